@@ -1,0 +1,177 @@
+"""Configuration: small frozen dataclasses, one per component, and named presets.
+
+The defaults are the paper's Atari 100k setting (Table "TWISTER hyper-parameters" and the
+original code's choices where the paper is silent). `PRESETS` holds the named variants:
+`atari100k`, `dmc` and `debug` (a small model for CPU runs and tests). Derived sizes are
+properties; a config is never mutated, `dataclasses.replace` gives a new one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of every network."""
+
+    num_latents: int = 32
+    """Number of categorical latent variables in z_t."""
+    num_classes: int = 32
+    """Classes per categorical latent."""
+    unimix: float = 0.01
+    """Uniform mixture in the latent, prior and discrete-actor probabilities."""
+    image_size: int = 64
+    """Height and width of the (square) RGB observations."""
+    encoder_channels: tuple[int, ...] = (32, 64, 128, 256)
+    """Channels of the strided convolutions (kernel 4, stride 2); the decoder mirrors them."""
+    width: int = 512
+    """Transformer width (model dimension) and action-mixer width."""
+    num_blocks: int = 4
+    """Transformer blocks."""
+    num_heads: int = 8
+    """Attention heads."""
+    ff_dim: int = 1024
+    """Feed-forward hidden size of each block."""
+    dropout: float = 0.1
+    """Dropout on attention weights, attention output and feed-forward output (world-model pass
+    only; imagination and acting run without it)."""
+    context: int = 8
+    """Previous tokens each query attends to (plus itself)."""
+    mlp_units: int = 512
+    """Hidden size of the reward, continue, actor and critic MLPs."""
+    mlp_layers: int = 2
+    """Hidden layers of the reward, continue, actor and critic MLPs."""
+    num_bins: int = 255
+    """Two-hot bins of the reward and critic heads, linspace(-20, 20) in symlog space."""
+    cpc_steps: int = 10
+    """K: AC-CPC heads, k = 0..K-1."""
+    cpc_units: int = 512
+    """Width of the AC-CPC predictor and representation MLPs."""
+    ln_eps: float = 1e-3
+    """LayerNorm epsilon of the convolutional and MLP layers."""
+    transformer_ln_eps: float = 1e-6
+    """LayerNorm epsilon inside the Transformer blocks."""
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    """Dtype of activations and matmuls; parameters and losses stay float32."""
+
+    @property
+    def latent_dim(self) -> int:
+        """Width of a flattened z_t."""
+        return self.num_latents * self.num_classes
+
+    @property
+    def feat_dim(self) -> int:
+        """Width of the model state s_t = [z_t, h_t]."""
+        return self.latent_dim + self.width
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """World-model loss scales and the AC-CPC options."""
+
+    reward_scale: float = 1.0
+    """Weight of the reward two-hot loss."""
+    continue_scale: float = 1.0
+    """Weight of the continue binary cross-entropy."""
+    reconstruction_scale: float = 1.0
+    """Weight of the pixel squared error (summed over pixels)."""
+    dyn_scale: float = 0.5
+    """beta_dyn: weight of KL(sg(post) || prior)."""
+    rep_scale: float = 0.1
+    """beta_rep: weight of KL(post || sg(prior))."""
+    free_nats: float = 1.0
+    """Each KL term is clipped below at this value, per (b, t)."""
+    cpc_scale: float = 1.0
+    """Weight of the AC-CPC loss (0 disables AC-CPC entirely)."""
+    cpc_weighting: Literal["geometric", "uniform"] = "geometric"
+    """Weighting of the K InfoNCE terms: the original code's 0.75^k normalised ("geometric"), or
+    the paper's equation, a uniform 1/K ("uniform")."""
+    cpc_decay: float = 0.75
+    """Decay of the geometric weighting."""
+    cpc_actions: bool = True
+    """Condition the AC-CPC predictors on the future actions (False is the paper's ablation)."""
+    augment: bool = True
+    """Random resized crop of the AC-CPC target views (False is the paper's ablation)."""
+    crop_scale: tuple[float, float] = (0.25, 1.0)
+    """Area fraction range of the random resized crop."""
+    crop_ratio: tuple[float, float] = (3 / 4, 4 / 3)
+    """Aspect-ratio range of the random resized crop."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ActorCriticConfig:
+    """Imagination and behaviour learning (DreamerV3 rules)."""
+
+    horizon: int = 15
+    """H: imagined steps from each posterior state."""
+    gamma: float = 0.997
+    """Discount."""
+    lambda_: float = 0.95
+    """lambda of the lambda-returns."""
+    entropy_scale: float = 3e-4
+    """eta: actor entropy bonus."""
+    return_norm_decay: float = 0.99
+    """EMA decay of the P95 - P5 return range."""
+    return_norm_low: float = 5.0
+    """Lower percentile of the return range."""
+    return_norm_high: float = 95.0
+    """Upper percentile of the return range."""
+    slow_critic_rate: float = 0.02
+    """Mixing rate of the slow critic EMA per update."""
+    slow_critic_reg: float = 1.0
+    """Weight of the critic's cross-entropy to the slow critic's output."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """The three Adam optimisers (constant learning rate, no weight decay)."""
+
+    wm_lr: float = 1e-4
+    wm_eps: float = 1e-8
+    wm_clip: float = 1000.0
+    actor_lr: float = 3e-5
+    actor_eps: float = 1e-5
+    actor_clip: float = 100.0
+    critic_lr: float = 3e-5
+    critic_eps: float = 1e-5
+    critic_clip: float = 100.0
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Everything the jitted learning and acting steps depend on."""
+
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    ac: ActorCriticConfig = dataclasses.field(default_factory=ActorCriticConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    batch_size: int = 16
+    """B: replay windows per update."""
+    seq_len: int = 64
+    """T: length of each replay window."""
+
+
+def debug_agent() -> AgentConfig:
+    """A small agent for CPU tests and quick runs; same structure, shrunk sizes."""
+    model = ModelConfig(
+        num_latents=8,
+        num_classes=8,
+        encoder_channels=(8, 16, 32, 32),
+        width=64,
+        num_blocks=2,
+        num_heads=2,
+        ff_dim=128,
+        context=8,
+        mlp_units=64,
+        mlp_layers=2,
+        cpc_steps=6,
+        cpc_units=64,
+    )
+    return AgentConfig(
+        model=model,
+        ac=ActorCriticConfig(horizon=8),
+        batch_size=8,
+        seq_len=16,
+    )

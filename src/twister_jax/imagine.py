@@ -1,0 +1,87 @@
+"""Imagination: H-step latent rollouts of the world model from every posterior state.
+
+Each of the B*T posterior states s_t = [z_t, h_t] of a replay window starts one trajectory, with
+the cached keys/values of its own last `context` tokens (t - context + 1 .. t, masked before the
+window start and across episode starts). Each step samples a_t from the actor, appends the
+token (z_t, a_t) through the KV cache to get h_{t+1}, samples z_{t+1} from the prior and keeps
+the last `context` tokens. Everything here is stop-gradient: the actor learns by REINFORCE.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from twister_jax import dists, losses
+from twister_jax.networks import Networks, WorldModel, preprocess_action
+from twister_jax.types import KVCache
+from twister_jax.world_model import Posterior, flat
+
+
+class Trajectory(NamedTuple):
+    """Imagined trajectories, time-major: index 0 is the start state."""
+
+    feat: jnp.ndarray  # (H+1, N, F) model states s_0..s_H
+    action: jnp.ndarray  # (H, N, A) a_0..a_{H-1}
+    reward: jnp.ndarray  # (H+1, N) decoded rewards; index 0 unused
+    cont: jnp.ndarray  # (H+1, N) continue flags: real 1 - terminal at 0, the head's mode after
+
+
+class ImagineCarry(NamedTuple):
+    z: jnp.ndarray  # (N, L*C)
+    h: jnp.ndarray  # (N, D)
+    cache: KVCache
+
+
+def start_caches(posterior: Posterior, context: int) -> KVCache:
+    """The KV cache of each of the B*T start states: tokens t - context + 1 .. t.
+
+    Slot m of start t holds token j = t - context + 1 + m; it is valid iff j >= 0 and token j is in
+    the same episode as token t. Returns keys/values [layers, B*T, context, heads, d_head].
+    """
+    layers, B, T = posterior.keys.shape[:3]
+    j = jnp.arange(T)[:, None] - context + 1 + jnp.arange(context)[None, :]  # (T, context)
+    episode = jnp.cumsum(posterior.is_first.astype(jnp.int32), axis=1)  # (B, T)
+    jc = jnp.clip(j, 0, T - 1)
+    valid = (j >= 0)[None] & (episode[:, jc] == episode[:, :, None])  # (B, T, context)
+
+    def gather(x):  # (layers, B, T, heads, dh) -> (layers, B*T, context, heads, dh)
+        g = x[:, :, jc]  # (layers, B, T, context, heads, dh)
+        return g.reshape((layers, B * T) + g.shape[3:])
+
+    return KVCache(gather(posterior.keys), gather(posterior.values), valid.reshape(B * T, -1))
+
+
+def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, networks: Networks,
+            horizon: int, discrete: bool) -> Trajectory:
+    """Roll out `horizon` steps from all B*T posterior states with `lax.scan`."""
+    wm = networks.world_model
+    context = wm.config.context
+    apply = lambda method, *a: wm.apply({"params": wm_params}, *a, method=method)
+    policy = lambda feat: networks.actor.apply({"params": actor_params}, feat)
+    n = posterior.z.shape[0] * posterior.z.shape[1]
+    start = ImagineCarry(posterior.z.reshape(n, -1), posterior.h.reshape(n, -1),
+                         start_caches(posterior, context))
+    not_first = jnp.zeros((n,), bool)
+
+    def step(carry: ImagineCarry, key):
+        key_action, key_latent = jax.random.split(key)
+        feat = jnp.concatenate([carry.z, carry.h.astype(carry.z.dtype)], axis=-1)
+        action = dists.policy_sample(key_action, policy(feat), discrete)
+        h, cache = apply(WorldModel.step, carry.z, preprocess_action(action, discrete),
+                         not_first, carry.cache)
+        prior_logits = apply(WorldModel.prior, h)
+        z = flat(jax.lax.stop_gradient(dists.sample_onehot(key_latent, prior_logits)))
+        return ImagineCarry(z, h, cache), (jnp.concatenate([z, h.astype(z.dtype)], -1), action)
+
+    _, (feats, actions) = jax.lax.scan(step, start, jax.random.split(key, horizon))
+    feat0 = jnp.concatenate([start.z, start.h.astype(start.z.dtype)], axis=-1)
+    feat = jnp.concatenate([feat0[None], feats], axis=0)  # (H+1, N, F)
+    reward = losses.twohot_mean(apply(WorldModel.reward, feats), networks.bins)  # (H, N)
+    reward = jnp.concatenate([jnp.zeros_like(reward[:1]), reward], axis=0)
+    cont = (apply(WorldModel.cont, feats) > 0).astype(jnp.float32)  # the mode: p > 0.5
+    cont = jnp.concatenate([posterior.continues.reshape(1, n), cont], axis=0)
+    traj = Trajectory(feat, actions, reward, cont)
+    return jax.tree_util.tree_map(jax.lax.stop_gradient, traj)

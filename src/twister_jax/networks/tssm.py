@@ -1,0 +1,210 @@
+"""The Transformer state-space model: action mixer, Transformer-XL relative attention, KV cache.
+
+Token t is built from (z_{t-1}, a_{t-1}) by the action mixer and the Transformer maps it to h_t.
+Each query attends to itself and the `context` previous tokens of the same episode. Positions
+enter only through the distance between query and key (sinusoidal relative encodings projected
+by a learned linear layer, with the global content bias u and position bias v of
+Transformer-XL), so a token's output does not depend on its absolute time: the same code serves
+the parallel masked pass over a replay window (`memory=None`) and the cached step of
+imagination and acting (`memory` = the keys and values of the last `context` tokens).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from twister_jax.networks.vision import dense_init
+from twister_jax.types import KVCache
+
+NEG_INF = -1e30
+
+
+def sinusoid_encoding(distances: np.ndarray, width: int) -> np.ndarray:
+    """[n] distances -> [n, width] encodings, [sin(d w_i), cos(d w_i)] with w_i = 10000^(-2i/width)."""
+    inv_freq = 1.0 / (10000.0 ** (np.arange(0, width, 2, dtype=np.float64) / width))
+    angles = distances.astype(np.float64)[:, None] * inv_freq[None, :]
+    return np.concatenate([np.sin(angles), np.cos(angles)], axis=-1).astype(np.float32)
+
+
+def window_mask(is_first: jnp.ndarray, context: int) -> tuple[jnp.ndarray, np.ndarray]:
+    """Attention mask and distances of the parallel pass over a window.
+
+    Args:
+      is_first: [B, T] bool; position 0 is treated as an episode start.
+      context: previous tokens each query may see.
+    Returns:
+      mask [B, T, T] bool: key j is visible to query t iff t - context <= j <= t and both lie in the
+        same episode; dist [T, T] int32: clip(t - j, 0, context).
+    """
+    T = is_first.shape[1]
+    first = jnp.asarray(is_first).at[:, 0].set(True)
+    episode = jnp.cumsum(first.astype(jnp.int32), axis=1)  # (B, T)
+    t = np.arange(T)
+    delta = t[:, None] - t[None, :]
+    band = (delta >= 0) & (delta <= context)
+    same = episode[:, :, None] == episode[:, None, :]
+    return same & band[None], np.clip(delta, 0, context).astype(np.int32)
+
+
+class RelativeAttention(nn.Module):
+    """Multi-head self-attention with Transformer-XL relative positions.
+
+    score(t, j) = [(q_t + u) . k_j + (q_t + v) . R_{t-j}] / sqrt(d_head), R_d = W_r sinusoid(d).
+    """
+
+    width: int
+    num_heads: int
+    context: int
+    dropout: float = 0.0
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, memory, mask, dist, deterministic: bool):
+        """x [N, Tq, D]; memory None or (k, v) [N, M, heads, d_head]; mask [N, Tq, M + Tq] bool;
+        dist [Tq, M + Tq] int32 in [0, context]. Returns (out [N, Tq, D], (k, v) of the new tokens)."""
+        n, tq, _ = x.shape
+        heads, dh = self.num_heads, self.width // self.num_heads
+        qkv = nn.Dense(3 * self.width, kernel_init=dense_init, dtype=self.dtype, name="qkv")(x)
+        q, k, v = jnp.split(qkv.reshape(n, tq, 3 * heads, dh), 3, axis=2)  # (N, Tq, heads, dh)
+        new_kv = (k, v)
+        if memory is not None:
+            k = jnp.concatenate([memory[0].astype(k.dtype), k], axis=1)
+            v = jnp.concatenate([memory[1].astype(v.dtype), v], axis=1)
+        u = self.param("u", nn.initializers.zeros, (heads, dh))
+        vb = self.param("v", nn.initializers.zeros, (heads, dh))
+        rel = sinusoid_encoding(np.arange(self.context + 1), self.width)  # (C+1, D)
+        r = nn.Dense(self.width, use_bias=False, kernel_init=dense_init, dtype=self.dtype,
+                     name="pos")(rel).reshape(self.context + 1, heads, dh)
+        content = jnp.einsum("nqhd,nkhd->nhqk", q + u.astype(q.dtype), k)
+        by_dist = jnp.einsum("nqhd,chd->nhqc", q + vb.astype(q.dtype), r)  # (N, heads, Tq, C+1)
+        onehot = jax.nn.one_hot(dist, self.context + 1, dtype=by_dist.dtype)  # (Tq, Tk, C+1)
+        position = jnp.einsum("nhqc,qkc->nhqk", by_dist, onehot)
+        scores = (content + position).astype(jnp.float32) / np.sqrt(dh)
+        scores = jnp.where(mask[:, None], scores, NEG_INF)
+        weights = jax.nn.softmax(scores, axis=-1)
+        weights = nn.Dropout(self.dropout)(weights, deterministic=deterministic)
+        out = jnp.einsum("nhqk,nkhd->nqhd", weights.astype(self.dtype), v).reshape(n, tq, -1)
+        out = nn.Dense(self.width, kernel_init=dense_init, dtype=self.dtype, name="out")(out)
+        out = nn.Dropout(self.dropout)(out, deterministic=deterministic)
+        return out, new_kv
+
+
+class Block(nn.Module):
+    """Post-LN Transformer block: x2 = LN(x + MHSA(x)); out = LN(x2 + FF(x2)), FF with ReLU."""
+
+    width: int
+    num_heads: int
+    ff_dim: int
+    context: int
+    dropout: float = 0.0
+    ln_eps: float = 1e-6
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, memory, mask, dist, deterministic: bool):
+        att, kv = RelativeAttention(self.width, self.num_heads, self.context, self.dropout,
+                                    self.dtype, name="attention")(x, memory, mask, dist,
+                                                                  deterministic)
+        x = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)(x + att).astype(self.dtype)
+        f = nn.relu(nn.Dense(self.ff_dim, kernel_init=dense_init, dtype=self.dtype)(x))
+        f = nn.Dense(self.width, kernel_init=dense_init, dtype=self.dtype)(f)
+        f = nn.Dropout(self.dropout)(f, deterministic=deterministic)
+        x = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)(x + f).astype(self.dtype)
+        return x, kv
+
+
+class TSSM(nn.Module):
+    """Action mixer, learned initial state and the stack of Transformer blocks.
+
+    Methods (through `apply(..., method=...)` on the enclosing world model):
+      `observe`: the parallel masked pass over [B, T] tokens, returning every layer's keys/values;
+      `step`: one token for each of N sequences through a KV cache of the last `context` tokens.
+    """
+
+    latent_dim: int
+    num_classes: int
+    width: int
+    num_blocks: int
+    num_heads: int
+    ff_dim: int
+    context: int
+    dropout: float = 0.0
+    ln_eps: float = 1e-3
+    transformer_ln_eps: float = 1e-6
+    dtype: jnp.dtype = jnp.float32
+
+    def setup(self):
+        # Starts as the probabilities of uniform categoricals: a point inside the latent space,
+        # whose mixer output has non-zero variance (an all-zero token makes every post-LN
+        # LayerNorm's gradient explode at initialisation).
+        self.initial_latent = self.param(
+            "initial_latent", nn.initializers.constant(1.0 / self.num_classes), (self.latent_dim,))
+        self.mix_in = nn.Dense(self.width, use_bias=False, kernel_init=dense_init, dtype=self.dtype)
+        self.mix_ln_in = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)
+        self.mix_out = nn.Dense(self.width, use_bias=False, kernel_init=dense_init, dtype=self.dtype)
+        self.mix_ln_out = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)
+        self.blocks = [
+            Block(self.width, self.num_heads, self.ff_dim, self.context, self.dropout,
+                  self.transformer_ln_eps, self.dtype, name=f"block_{i}")
+            for i in range(self.num_blocks)
+        ]
+
+    def tokens(self, z_prev, a_prev, is_first):
+        """Action mixer: concat(z_{t-1}, a_{t-1}) -> Linear -> LN -> SiLU -> Linear -> LN.
+
+        z_prev [..., L*C], a_prev [..., A], is_first [...] bool -> tokens [..., D]. At an episode
+        start the learned initial latent and a zero action replace (z_{t-1}, a_{t-1}).
+        """
+        first = is_first[..., None]
+        z_in = jnp.where(first, self.initial_latent.astype(z_prev.dtype), z_prev)
+        a_in = jnp.where(first, jnp.zeros_like(a_prev), a_prev)
+        x = jnp.concatenate([z_in, a_in], axis=-1).astype(self.dtype)
+        x = nn.silu(self.mix_ln_in(self.mix_in(x))).astype(self.dtype)
+        return self.mix_ln_out(self.mix_out(x)).astype(self.dtype)
+
+    def _blocks(self, x, memory_k, memory_v, mask, dist, deterministic):
+        keys, values = [], []
+        for i, block in enumerate(self.blocks):
+            memory = None if memory_k is None else (memory_k[i], memory_v[i])
+            x, (k, v) = block(x, memory, mask, dist, deterministic)
+            keys.append(k)
+            values.append(v)
+        return x, jnp.stack(keys), jnp.stack(values)
+
+    def observe(self, z_prev, a_prev, is_first, deterministic: bool = True):
+        """Parallel pass over windows.
+
+        Args:
+          z_prev: [B, T, L*C] z_{t-1} (anything at t = 0 and episode starts: replaced).
+          a_prev: [B, T, A] a_{t-1}.
+          is_first: [B, T] bool; position 0 always counts as a start.
+        Returns:
+          h [B, T, D], keys and values [layers, B, T, heads, d_head] of every token.
+        """
+        first = jnp.asarray(is_first).at[:, 0].set(True)
+        x = self.tokens(z_prev, a_prev, first)
+        mask, dist = window_mask(first, self.context)
+        return self._blocks(x, None, None, mask, dist, deterministic)
+
+    def step(self, z_prev, a_prev, is_first, cache: KVCache):
+        """One token for each of N sequences, attending to its cache and itself (no dropout).
+
+        z_prev [N, L*C], a_prev [N, A], is_first [N] bool (an episode start clears the cache);
+        cache holds keys/values [layers, N, context, heads, d_head], oldest first, and
+        valid [N, context]. Returns h [N, D] and the cache with this token appended and the
+        oldest dropped.
+        """
+        valid = cache.valid & ~is_first[:, None]
+        x = self.tokens(z_prev, a_prev, is_first)[:, None]  # (N, 1, D)
+        mask = jnp.concatenate([valid, jnp.ones_like(valid[:, :1])], axis=1)[:, None]
+        dist = np.arange(self.context, -1, -1, dtype=np.int32)[None]  # (1, context + 1)
+        h, k, v = self._blocks(x, cache.k, cache.v, mask, dist, True)
+        new = KVCache(
+            k=jnp.concatenate([cache.k[:, :, 1:], k.astype(cache.k.dtype)], axis=2),
+            v=jnp.concatenate([cache.v[:, :, 1:], v.astype(cache.v.dtype)], axis=2),
+            valid=jnp.concatenate([valid[:, 1:], jnp.ones_like(valid[:, :1])], axis=1),
+        )
+        return h[:, 0], new

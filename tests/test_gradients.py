@@ -1,0 +1,120 @@
+"""Gradient routing: which losses move which parameters."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from conftest import random_batch
+
+from twister_jax.actor_critic import actor_critic_loss
+from twister_jax.agent import make_agent
+from twister_jax.config import debug_agent
+from twister_jax.envs.base import ActionSpec
+from twister_jax.imagine import imagine
+from twister_jax.world_model import world_model_loss
+
+A = 4
+
+
+def norm(tree) -> float:
+    return float(optax.global_norm(tree))
+
+
+def setup(loss_overrides=None, discrete=True):
+    config = debug_agent()
+    if loss_overrides:
+        config = dataclasses.replace(config, loss=dataclasses.replace(config.loss,
+                                                                      **loss_overrides))
+    agent = make_agent(config, ActionSpec(discrete, A))
+    state = agent.init(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    batch = random_batch(rng, 2, config.seq_len, A)
+    if not discrete:
+        batch = batch._replace(action=rng.uniform(-1, 1, batch.action.shape).astype(np.float32))
+    return agent, state, batch
+
+
+def wm_grads(agent, state, batch):
+    fn = lambda p: world_model_loss(p, batch, jax.random.PRNGKey(1), agent.networks,
+                                    agent.config, agent.discrete)[0]
+    return jax.grad(fn)(state.wm_params)
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_actor_loss_moves_only_the_actor(discrete):
+    agent, state, batch = setup(discrete=discrete)
+    # A critic with a non-zero output layer, so that values and advantages are not all zero.
+    critic = jax.tree_util.tree_map(lambda x: x + 0.05, state.critic_params)
+    _, (_, posterior) = world_model_loss(state.wm_params, batch, jax.random.PRNGKey(1),
+                                         agent.networks, agent.config, agent.discrete)
+
+    def losses(wm_params, actor_params, critic_params):
+        traj = imagine(wm_params, actor_params, posterior, jax.random.PRNGKey(2), agent.networks,
+                       agent.config.ac.horizon, discrete)
+        _, (metrics, _) = actor_critic_loss(actor_params, critic_params, critic,
+                                            state.return_scale, traj, agent.networks,
+                                            agent.config.ac, discrete)
+        return metrics["ac/actor_loss"], metrics["ac/critic_loss"]
+
+    g_wm, g_actor, g_critic = jax.grad(lambda *p: losses(*p)[0], argnums=(0, 1, 2))(
+        state.wm_params, state.actor_params, critic)
+    assert norm(g_actor) > 0
+    assert norm(g_wm) == 0 and norm(g_critic) == 0
+    g_wm, g_actor, g_critic = jax.grad(lambda *p: losses(*p)[1], argnums=(0, 1, 2))(
+        state.wm_params, state.actor_params, critic)
+    assert norm(g_critic) > 0
+    assert norm(g_wm) == 0 and norm(g_actor) == 0
+
+
+def test_representation_kl_does_not_train_the_prior():
+    only_rep = dict(reward_scale=0, continue_scale=0, reconstruction_scale=0, dyn_scale=0,
+                    cpc_scale=0, free_nats=0.0)
+    agent, state, batch = setup(only_rep)
+    g = wm_grads(agent, state, batch)
+    assert norm(g["encoder"]) > 0
+    assert norm(g["dynamics"]) == 0 and norm(g["tssm"]) == 0
+
+
+def test_dynamics_kl_trains_the_prior_not_the_posterior_targets():
+    only_dyn = dict(reward_scale=0, continue_scale=0, reconstruction_scale=0, rep_scale=0,
+                    cpc_scale=0, free_nats=0.0)
+    agent, state, batch = setup(only_dyn)
+    g = wm_grads(agent, state, batch)
+    assert norm(g["dynamics"]) > 0 and norm(g["tssm"]) > 0
+    # The encoder is reached only through the tokens z_{t-1}, not through the KL target q(z_t):
+    # with a single step per window there is no previous token, hence no gradient at all.
+    batch1 = jax.tree_util.tree_map(lambda x: x[:, :1], batch)
+    assert norm(wm_grads(agent, state, batch1)["encoder"]) == 0
+
+
+def test_free_nats_stop_gradients_below_the_threshold():
+    agent, state, batch = setup(dict(reward_scale=0, continue_scale=0, reconstruction_scale=0,
+                                     cpc_scale=0, free_nats=1e6))
+    assert norm(wm_grads(agent, state, batch)) == 0
+
+
+def test_cpc_targets_are_not_stop_gradient():
+    agent, state, batch = setup(dict(reward_scale=0, continue_scale=0, reconstruction_scale=0,
+                                     dyn_scale=0, rep_scale=0))
+    g = wm_grads(agent, state, batch)
+    for k in range(agent.config.model.cpc_steps):
+        assert norm(g[f"cpc_representations_{k}"]) > 0
+        assert norm(g[f"cpc_predictors_{k}"]) > 0
+    assert norm(g["encoder"]) > 0 and norm(g["decoder"]) == 0
+
+
+def test_train_step_updates_every_network():
+    agent, state, batch = setup()
+    before = jax.tree_util.tree_map(jnp.copy, state)
+    state, metrics = agent.train_step(state, batch, jax.random.PRNGKey(3))
+    for name in ("wm_params", "actor_params", "critic_params", "slow_critic_params"):
+        delta = jax.tree_util.tree_map(lambda a, b: a - b, getattr(state, name),
+                                       getattr(before, name))
+        assert norm(delta) > 0, name
+    assert int(state.step) == 1
+    assert all(bool(jnp.isfinite(v).all()) for v in metrics.values())
