@@ -154,7 +154,8 @@ def make_agent(config: AgentConfig, action_spec: ActionSpec) -> Agent:
     return Agent(
         config=config,
         action_spec=action_spec,
-        networks=make_networks(config.model, action_spec.dim, action_spec.discrete),
+        networks=make_networks(config.model, action_spec.dim, action_spec.discrete,
+                               config.loss.cpc_actions),
         wm_opt=adam(o.wm_lr, o.wm_eps, o.wm_clip),
         actor_opt=adam(o.actor_lr, o.actor_eps, o.actor_clip),
         critic_opt=adam(o.critic_lr, o.critic_eps, o.critic_clip),

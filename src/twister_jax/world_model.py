@@ -93,7 +93,7 @@ def world_model_loss(params, batch: Batch, key: jax.Array, networks: Networks,
         if lc.augment:
             views = random_resized_crop(key_crop, batch.obs, lc.crop_scale, lc.crop_ratio)
         z_aug = flat(sample_onehot(key_aug, apply(WorldModel.encode, views)))
-        preds, targets = apply(WorldModel.cpc, feat_hat, action, z_aug, lc.cpc_actions)
+        preds, targets = apply(WorldModel.cpc, feat_hat, action, z_aug)
         decay = lc.cpc_decay if lc.cpc_weighting == "geometric" else None
         weights = losses.cpc_weights(len(preds), decay)
         cpc, cpc_metrics = losses.ac_cpc_loss(preds, targets, weights)

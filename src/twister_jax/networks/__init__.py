@@ -34,6 +34,7 @@ class WorldModel(nn.Module):
 
     config: ModelConfig
     action_dim: int
+    cpc_actions: bool = True  # condition the AC-CPC predictors on the future actions
 
     def setup(self):
         c = self.config
@@ -81,7 +82,7 @@ class WorldModel(nn.Module):
         """Cached TSSM step: see `TSSM.step`."""
         return self.tssm.step(z_prev, a_prev, is_first, cache)
 
-    def cpc(self, feat, actions, z_aug, use_actions: bool = True):
+    def cpc(self, feat, actions, z_aug):
         """AC-CPC predictions and targets for k = 0..K-1.
 
         Args:
@@ -96,7 +97,7 @@ class WorldModel(nn.Module):
         preds, targets = [], []
         for k in range(self.config.cpc_steps):
             x = feat[:, : T - k]
-            if use_actions and k > 0:
+            if self.cpc_actions and k > 0:
                 future = [actions[:, i : T - k + i] for i in range(k)]
                 x = jnp.concatenate([x] + future, axis=-1)  # (B, T-k, F + k*A)
             preds.append(self.cpc_predictors[k](x))
@@ -148,9 +149,10 @@ class Networks(NamedTuple):
     bins: np.ndarray  # (num_bins,) symlog-space bin centres of the reward and critic heads
 
 
-def make_networks(config: ModelConfig, action_dim: int, discrete: bool) -> Networks:
+def make_networks(config: ModelConfig, action_dim: int, discrete: bool,
+                  cpc_actions: bool = True) -> Networks:
     return Networks(
-        world_model=WorldModel(config, action_dim),
+        world_model=WorldModel(config, action_dim, cpc_actions),
         actor=Actor(config, action_dim, discrete),
         critic=Critic(config),
         bins=np.asarray(losses.symlog_bins(config.num_bins)),
