@@ -21,7 +21,7 @@ from twister_jax import dists
 from twister_jax.actor_critic import actor_critic_loss
 from twister_jax.config import AgentConfig
 from twister_jax.envs.base import ActionSpec
-from twister_jax.imagine import imagine
+from twister_jax.imagine import imagine, open_loop_predict
 from twister_jax.networks import Networks, WorldModel, init_params, make_networks, preprocess_action
 from twister_jax.types import Batch, KVCache, PolicyState
 from twister_jax.world_model import flat, world_model_loss
@@ -147,6 +147,18 @@ class Agent:
     def policy_step(self):
         """Jitted `act`, with `greedy` static."""
         return jax.jit(self.act, static_argnames="greedy", donate_argnums=2)
+
+
+    @functools.cached_property
+    def open_loop(self):
+        """Jitted open-loop prediction: (wm_params, batch, context, key) -> uint8 frames."""
+
+        def predict(wm_params, batch: Batch, context: int, key):
+            cache = self.initial_policy_state(batch.obs.shape[0]).cache
+            return open_loop_predict(wm_params, self.networks, batch, cache, context, key,
+                                     self.discrete)
+
+        return jax.jit(predict, static_argnames="context")
 
 
 def make_agent(config: AgentConfig, action_spec: ActionSpec) -> Agent:

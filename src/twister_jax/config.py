@@ -175,3 +175,76 @@ def debug_agent() -> AgentConfig:
         batch_size=8,
         seq_len=16,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A training run: the environment, the budget, the schedule and the agent."""
+
+    env: str = "atari:pong"
+    """Environment as family:task: atari:<game>, dmc:<domain>_<task> or builtin:catch."""
+    preset: Literal["atari100k", "dmc", "debug"] = "atari100k"
+    """Named defaults: atari100k, dmc or debug (chosen from the env family unless given)."""
+    steps: int = 100_000
+    """Agent steps: policy decisions summed over the training envs (4 frames each on Atari)."""
+    seed: int = 0
+    """Seed of parameters, environments, replay sampling and every PRNG key."""
+    logdir: str = ""
+    """Run directory (default: logs/<env>-<preset>-seed<seed>); an existing one is resumed."""
+    num_envs: int = 1
+    """Training environments stepped in lockstep."""
+    updates_per_step: float = 1.0
+    """Train ratio: updates per agent step (Atari 1; DMC 0.5, i.e. 2 updates per step of 4 envs)."""
+    prefill: int = 6400
+    """Agent steps of uniform random actions before the first update (100 windows of 64)."""
+    replay_capacity: int = 1_000_000
+    """Replay capacity in agent steps, over all training envs."""
+    eval_every: int = 10_000
+    """Agent steps between periodic greedy evaluations (0: none)."""
+    eval_episodes: int = 8
+    """Episodes of each periodic evaluation."""
+    final_eval_episodes: int = 100
+    """Episodes of the final evaluation (the protocol: Atari 100, DMC 10)."""
+    eval_envs: int = 16
+    """Evaluation environments run in parallel."""
+    checkpoint_every: int = 10_000
+    """Agent steps between checkpoints (one is always written at the end)."""
+    log_every: int = 250
+    """Updates between metric fetches from the device (the only host syncs of training)."""
+    save_replay: bool = True
+    """Save the replay with each checkpoint so that a resumed run continues exactly."""
+    video: bool = True
+    """Write a GIF of one evaluation episode and an image of open-loop predictions."""
+    agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+    """The learning agent."""
+
+    @property
+    def family(self) -> str:
+        return self.env.split(":", 1)[0]
+
+
+def atari100k(env: str = "atari:pong") -> TrainConfig:
+    """The paper's Atari 100k setting: 100k agent steps, 1 env, 1 update per step, 100 eval
+    episodes."""
+    return TrainConfig(env=env, preset="atari100k")
+
+
+def dmc(env: str = "dmc:walker_run") -> TrainConfig:
+    """DMC from pixels: 1M frames = 500k agent steps over 4 envs, 2 updates per env step."""
+    return TrainConfig(env=env, preset="dmc", steps=500_000, num_envs=4, updates_per_step=0.5,
+                       eval_every=50_000, eval_episodes=10, final_eval_episodes=10,
+                       eval_envs=10, checkpoint_every=50_000)
+
+
+def debug(env: str = "builtin:catch") -> TrainConfig:
+    """A few minutes on a CPU: the debug agent on a short budget (learns builtin:catch)."""
+    dmc_like = env.startswith("dmc:")
+    return TrainConfig(env=env, preset="debug", steps=4_000, num_envs=4 if dmc_like else 1,
+                       updates_per_step=0.25, prefill=256, replay_capacity=100_000,
+                       eval_every=1_000, eval_episodes=16, final_eval_episodes=64,
+                       eval_envs=16, checkpoint_every=1_000, log_every=25,
+                       agent=debug_agent())
+
+
+PRESETS = {"atari100k": atari100k, "dmc": dmc, "debug": debug}
+DEFAULT_PRESET = {"atari": "atari100k", "dmc": "dmc", "builtin": "debug"}

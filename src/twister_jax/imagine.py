@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from twister_jax import dists, losses
 from twister_jax.networks import Networks, WorldModel, preprocess_action
-from twister_jax.types import KVCache
+from twister_jax.types import Batch, KVCache
 from twister_jax.world_model import Posterior, flat
 
 
@@ -85,3 +85,36 @@ def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, netwo
     cont = jnp.concatenate([posterior.continues.reshape(1, n), cont], axis=0)
     traj = Trajectory(feat, actions, reward, cont)
     return jax.tree_util.tree_map(jax.lax.stop_gradient, traj)
+
+
+def open_loop_predict(wm_params, networks: Networks, batch: Batch, cache: KVCache, context: int,
+                      key: jax.Array, discrete: bool) -> jnp.ndarray:
+    """Open-loop video prediction: posterior latents for the first `context` steps of each
+    window, then latents sampled from the prior, driven by the recorded actions, all decoded.
+
+    batch fields [B, T, ...]; cache an empty cache for B sequences. Returns uint8
+    [B, T, 64, 64, 3].
+    """
+    wm = networks.world_model
+    apply = lambda method, *a: wm.apply({"params": wm_params}, *a, method=method)
+    key_post, key_prior = jax.random.split(key)
+    T = batch.obs.shape[1]
+    z_post = flat(dists.sample_onehot(key_post, apply(WorldModel.encode, batch.obs)))
+    action = preprocess_action(jnp.asarray(batch.action, jnp.float32), discrete)
+    first = jnp.asarray(batch.is_first).at[:, 0].set(True)
+
+    def step(carry, inputs):
+        cache, z_prev, a_prev = carry
+        z_t, a_t, first_t, t, key = inputs
+        h, cache = apply(WorldModel.step, z_prev, a_prev, first_t, cache)
+        z_prior = flat(dists.sample_onehot(key, apply(WorldModel.prior, h)))
+        z = jnp.where(t < context, z_t, z_prior)
+        return (cache, z, a_t), z
+
+    time_major = lambda x: jnp.swapaxes(x, 0, 1)
+    inputs = (time_major(z_post), time_major(action), time_major(first), jnp.arange(T),
+              jax.random.split(key_prior, T))
+    start = (cache, jnp.zeros_like(z_post[:, 0]), jnp.zeros_like(action[:, 0]))
+    _, z = jax.lax.scan(step, start, inputs)
+    image = apply(WorldModel.decode, time_major(z))
+    return jnp.clip((image + 0.5) * 255.0, 0, 255).astype(jnp.uint8)

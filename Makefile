@@ -1,0 +1,43 @@
+# twister_jax: `make train` and `make test` create the environment when it is missing.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# Headless EGL rendering for the DeepMind Control Suite (Mesa on a CPU, the NVIDIA driver on a GPU).
+APT_PACKAGES := libegl1 libopengl0 libgl1-mesa-dri
+HAS_GPU := $(shell nvidia-smi -L >/dev/null 2>&1 && echo 1)
+JAX_EXTRA := $(if $(HAS_GPU),"jax[cuda13]>=0.10,<0.12",)
+TRAIN_ARGS ?= $(if $(HAS_GPU),--env atari:pong,--env builtin:catch --preset debug)
+export MUJOCO_GL ?= egl
+
+.PHONY: install test lint train system-deps clean
+
+$(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory system-deps
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]' $(JAX_EXTRA)
+	@touch $(STAMP)
+
+install:
+	@rm -f $(STAMP)
+	@$(MAKE) --no-print-directory $(STAMP)
+
+system-deps:
+	@if [ -e /usr/lib/x86_64-linux-gnu/libEGL.so.1 ] || [ -e /usr/lib/aarch64-linux-gnu/libEGL.so.1 ]; then :; \
+	elif command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	  echo "installing $(APT_PACKAGES) for headless rendering"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(APT_PACKAGES) >/dev/null; \
+	else echo "warning: libEGL not found; install $(APT_PACKAGES) for dmc:* environments" >&2; fi
+
+test: $(STAMP)
+	$(PY) -m pytest tests
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check src tests experiments
+
+train: $(STAMP)
+	$(PY) -m twister_jax.train $(TRAIN_ARGS)
+
+clean:
+	rm -rf $(VENV) build src/*.egg-info .pytest_cache .ruff_cache

@@ -1,0 +1,363 @@
+"""Checkpoints of the training state, the host counters and the replay (impure: files only).
+
+    ckpt = Checkpointer(f"{logdir}/checkpoints", keep=2)
+    ckpt.save(step, state, meta={"env_steps": n, "rng": numpy_rng_state(gen)}, replay=replay)
+    if ckpt.latest_step() is not None:
+        state, meta = ckpt.restore(agent.init(key))   # or jax.eval_shape(agent.init, key)
+        ckpt.restore_replay(replay)
+
+Layout of `directory`: one orbax step folder per kept checkpoint, `<step>/state` (the state
+pytree, `StandardSave`) and `<step>/meta` (a JSON record, `JsonSave`), plus one `replay.npz`.
+
+Atomicity. Orbax writes a step into `<step>.orbax-checkpoint-tmp` and renames it to `<step>` once
+every file is written; `latest_step()` lists only finished step folders, so a process killed in
+the middle of `save` leaves the previous checkpoint as the latest. Saves are synchronous
+(`enable_async_checkpointing=False`, then `wait_until_finished`): when `save` returns, the rename
+has happened. A writing `Checkpointer` deletes leftover temporary folders (in the background from
+its creation, done before its first save); a `read_only` one, for a second process such as an
+evaluator, leaves them to the writer. The replay is written (tmp + os.replace) before the orbax
+save, so it is never older than the newest checkpoint; it can be newer when a save was cut short,
+which `restore_replay` detects from the row count and head recorded in the checkpoint and reports.
+Files are not fsynced: a kill of the process is covered, a power cut may not be.
+
+`config_fingerprint` and `check_run_config` guard a log directory against being resumed with a
+different configuration.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import warnings
+from collections.abc import Iterable
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+REPLAY_FILE = "replay.npz"
+CONFIG_FILE = "config.json"
+_STATE, _RECORD = "state", "meta"  # orbax item names inside each step folder
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint whose state tree differs in structure or shapes from the target state."""
+
+
+class RunMismatch(ValueError):
+    """A log directory whose recorded configuration differs from the current one."""
+
+
+class Checkpointer:
+    """Saves and restores (state, meta, replay) under one directory, keeping the last `keep`."""
+
+    def __init__(self, directory: str | os.PathLike, keep: int = 2, read_only: bool = False):
+        """read_only: for a second process (an evaluator) reading the checkpoints of a running
+        one; it never saves, and leaves temporary folders alone (the writer may be using them).
+        """
+        if keep < 1:
+            raise ValueError(f"keep must be at least 1, got {keep}")
+        self.directory = os.path.abspath(os.fspath(directory))
+        self.read_only = read_only
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=None if read_only else keep,
+            enable_async_checkpointing=False,
+            create=not read_only,
+            cleanup_tmp_directories=not read_only,
+            read_only=read_only,
+        )
+        self._manager = ocp.CheckpointManager(
+            self.directory,
+            options=options,
+            item_handlers={
+                _STATE: ocp.StandardCheckpointHandler(),
+                _RECORD: ocp.JsonCheckpointHandler(),
+            },
+        )
+        self._last: tuple[int, dict] | None = None  # (step, record) of the last save/restore
+
+    @property
+    def replay_path(self) -> str:
+        return os.path.join(self.directory, REPLAY_FILE)
+
+    def all_steps(self) -> list[int]:
+        """Steps of the finished checkpoints on disk, oldest first."""
+        self._manager.reload()
+        return sorted(self._manager.all_steps())
+
+    def latest_step(self) -> int | None:
+        """The newest finished checkpoint's step, None when there is none."""
+        steps = self.all_steps()
+        return steps[-1] if steps else None
+
+    def save(self, step: int, state: Any, meta: dict, replay=None) -> bool:
+        """Writes checkpoint `step`; returns False (writing nothing) if `step` already exists.
+
+        state: a pytree of arrays (uint32 or typed PRNG keys included). meta: a JSON-able dict;
+        it comes back from `restore` through JSON, so tuples return as lists. replay: a
+        `Replay`, written to `<directory>/replay.npz` first. Blocks until the checkpoint is
+        complete on disk, then deletes all but the newest `keep` checkpoints.
+        """
+        if self.read_only:
+            raise RuntimeError(f"checkpointer of {self.directory} is read-only")
+        step = int(step)
+        try:
+            json.dumps(meta, allow_nan=True)
+        except TypeError as e:
+            raise TypeError(f"checkpoint meta must be JSON-able: {e}") from None
+        steps = self.all_steps()
+        if step in steps:
+            return False
+        if steps and step < steps[-1]:
+            raise ValueError(f"step {step} is older than the latest checkpoint {steps[-1]} in "
+                             f"{self.directory}")
+        record = {"meta": meta, "replay": None}
+        if replay is not None:
+            replay.save(self.replay_path)
+            record["replay"] = _replay_info(self.replay_path)
+        args = ocp.args.Composite(
+            **{_STATE: ocp.args.StandardSave(state), _RECORD: ocp.args.JsonSave(record)})
+        saved = self._manager.save(step, args=args)
+        self._manager.wait_until_finished()
+        if not saved:
+            raise RuntimeError(f"orbax declined to save step {step} in {self.directory}")
+        self._last = (step, _canonical(record))  # the checkpoint that names replay.npz now
+        return True
+
+    def restore(self, target_state: Any, step: int | None = None) -> tuple[Any, dict]:
+        """Loads checkpoint `step` (default: the latest) into the structure of `target_state`.
+
+        target_state: a concrete or abstract (`jax.eval_shape`) state whose shardings and dtypes
+        the restored arrays take; abstract leaves without a sharding go to the first local
+        device. Raises FileNotFoundError when there is no checkpoint and CheckpointMismatch when
+        the saved tree differs in structure or shapes. Returns (state, meta).
+        """
+        if step is None:
+            step = self.latest_step()
+            if step is None:
+                raise FileNotFoundError(f"no checkpoint in {self.directory}")
+        self._check_matches(step, target_state)
+        args = ocp.args.Composite(**{
+            _STATE: ocp.args.StandardRestore(_restore_target(target_state)),
+            _RECORD: ocp.args.JsonRestore(),
+        })
+        restored = self._manager.restore(step, args=args)
+        record = restored[_RECORD]
+        self._last = (step, record)
+        return restored[_STATE], record["meta"]
+
+    def restore_replay(self, replay, strict: bool = False) -> bool:
+        """Loads `<directory>/replay.npz` into `replay`; False when there is no such file.
+
+        Compares the file with what the checkpoint last restored or saved here (else the latest
+        on disk) recorded about it; on a mismatch it warns, or raises CheckpointMismatch
+        when `strict`, naming both row counts.
+        """
+        if not os.path.exists(self.replay_path):
+            return False
+        if self._last is not None:
+            step, record = self._last
+        else:
+            step = self.latest_step()
+            record = self._read_record(step) if step is not None else None
+        found = _replay_info(self.replay_path)
+        expected = None if record is None else record.get("replay")
+        if expected != found:
+            if record is None:
+                recorded = "there is no checkpoint"
+            elif expected is None:
+                recorded = f"checkpoint {step} saved no replay"
+            else:
+                recorded = (f"checkpoint {step} recorded {expected['rows']} rows "
+                            f"(head {expected['head']})")
+            msg = (f"{self.replay_path} holds {found['rows']} rows (head {found['head']}) but "
+                   f"{recorded}; the file comes from another save")
+            if strict:
+                raise CheckpointMismatch(msg)
+            warnings.warn(msg, stacklevel=2)
+        replay.load(self.replay_path)
+        return True
+
+    def close(self) -> None:
+        self._manager.close()
+
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _read_record(self, step: int) -> dict:
+        args = ocp.args.Composite(**{_RECORD: ocp.args.JsonRestore()})
+        return self._manager.restore(step, args=args)[_RECORD]
+
+    def _check_matches(self, step: int, target_state: Any) -> None:
+        """Raises CheckpointMismatch at the first leaf whose path or shape differs."""
+        metadata = self._manager.item_metadata(step)[_STATE]
+        if metadata is None:
+            raise CheckpointMismatch(f"checkpoint {step} in {self.directory} has no state")
+        saved = _leaf_shapes(getattr(metadata, "tree", metadata))
+        wanted = _leaf_shapes(target_state)
+        where = f"checkpoint {step} in {self.directory} does not match the target state"
+        for path, shape in wanted.items():
+            if path not in saved:
+                raise CheckpointMismatch(
+                    f"{where}: leaf '{path}' (shape {shape} in the target) is not in the "
+                    f"checkpoint")
+            if saved[path] != shape:
+                raise CheckpointMismatch(
+                    f"{where}: leaf '{path}' has shape {saved[path]} in the checkpoint, {shape} "
+                    f"in the target")
+        for path, shape in saved.items():
+            if path not in wanted:
+                raise CheckpointMismatch(
+                    f"{where}: leaf '{path}' (shape {shape} in the checkpoint) is not in the "
+                    f"target")
+
+
+def _path_str(path: Iterable[Any]) -> str:
+    """'wm_params.encoder.kernel' from a pytree key path, whatever the kind of each key."""
+    parts = []
+    for k in path:
+        for attr in ("key", "name", "idx"):  # DictKey, GetAttrKey, SequenceKey/FlattenedIndexKey
+            if hasattr(k, attr):
+                parts.append(str(getattr(k, attr)))
+                break
+        else:
+            parts.append(str(k))
+    return ".".join(parts)
+
+
+def _is_prng_key(x: Any) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _leaf_shapes(tree: Any) -> dict[str, tuple[int, ...]]:
+    """Dotted leaf path -> stored shape (a typed PRNG key is stored as its uint32 key data)."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if _is_prng_key(leaf):
+            leaf = jax.eval_shape(jax.random.key_data, leaf)
+        out[_path_str(path)] = tuple(np.shape(leaf) if not hasattr(leaf, "shape") else leaf.shape)
+    return out
+
+
+def _restore_target(target_state: Any) -> Any:
+    """Abstract arrays with the target's shapes, dtypes and shardings (default: one device)."""
+    default = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def abstract(x):
+        if isinstance(x, jax.Array | jax.ShapeDtypeStruct):
+            sharding = getattr(x, "sharding", None) or default
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+        return x
+
+    return jax.tree_util.tree_map(abstract, target_state)
+
+
+def _replay_info(path: str) -> dict:
+    """Rows, row count per stream and write head recorded inside a replay file."""
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+    return {"rows": meta["count"] * meta["num_envs"], "count": meta["count"],
+            "head": meta["head"]}
+
+
+def numpy_rng_state(gen: np.random.Generator) -> dict:
+    """The bit-generator state of `gen` as plain JSON types (arrays become lists)."""
+    def plain(o):
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, np.generic):
+            return o.item()
+        raise TypeError(f"cannot make {type(o).__name__} JSON-able")
+
+    return json.loads(json.dumps(gen.bit_generator.state, default=plain))
+
+
+def set_numpy_rng_state(gen: np.random.Generator, state: dict) -> None:
+    """Puts back a state from `numpy_rng_state` (mutates `gen`)."""
+    name = type(gen.bit_generator).__name__
+    if state.get("bit_generator") != name:
+        raise ValueError(f"state is for {state.get('bit_generator')}, the generator uses {name}")
+    gen.bit_generator.state = state
+
+
+def _canonical(obj: Any) -> Any:
+    """`obj` as it reads back from JSON (tuples become lists, keys strings)."""
+    return json.loads(json.dumps(obj))
+
+
+def config_fingerprint(config_dict: dict) -> str:
+    """A stable 16-hex-digit hash of a JSON-able dict (key order and tuple/list do not matter)."""
+    text = json.dumps(_canonical(config_dict), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    """{'a': {'b': 1}} -> {'a.b': 1}; empty dicts stay leaves."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _may_differ(key: str, allowed: Iterable[str]) -> bool:
+    """True when `key` equals an allowed key, lies below one, or ends with one's name."""
+    return any(key == a or key.startswith(a + ".") or key.rsplit(".", 1)[-1] == a
+               for a in allowed)
+
+
+_ABSENT = "<absent>"
+
+
+def check_run_config(logdir: str | os.PathLike, config_dict: dict,
+                     keys_that_may_differ: Iterable[str] = ("steps",)) -> bool:
+    """Compares `config_dict` with `<logdir>/config.json`, then writes it there (atomically).
+
+    Keys compare by dotted path ('agent.optim.wm_lr'); an entry of `keys_that_may_differ`
+    matches the full path, everything below it, or the last name of a path. Returns True when a
+    config.json was there (a resumed run). Raises RunMismatch naming the first other key that
+    differs, with both values, and then leaves the file as it was.
+    """
+    logdir = os.fspath(logdir)
+    keys_that_may_differ = tuple(keys_that_may_differ)
+    path = os.path.join(logdir, CONFIG_FILE)
+    new = _canonical(config_dict)
+    existed = os.path.exists(path)
+    if existed:
+        with open(path) as f:
+            old = json.load(f)
+        a, b = _flatten(old), _flatten(new)
+        for key in list(b) + [k for k in a if k not in b]:
+            if _may_differ(key, keys_that_may_differ):
+                continue
+            before, now = a.get(key, _ABSENT), b.get(key, _ABSENT)
+            if before != now:
+                raise RunMismatch(
+                    f"{path} was written by a different run: '{key}' is {before!r} there and "
+                    f"{now!r} now (allowed to differ: {', '.join(keys_that_may_differ)})")
+    os.makedirs(logdir, exist_ok=True)
+    _write_json_atomic(path, new)
+    return existed
+
+
+def _write_json_atomic(path: str, obj: Any) -> None:
+    """Writes JSON to a temporary file beside `path`, then renames it over `path`."""
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=True)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise

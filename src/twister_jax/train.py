@@ -1,0 +1,353 @@
+"""Train an agent: `python -m twister_jax.train --env atari:pong` (see `--help`).
+
+The host loop (impure: environments, replay, logs, checkpoints) around the jitted steps. Each
+iteration acts in the training envs with the jitted policy step, dispatches the updates the
+train ratio has earned (asynchronously), samples the next batch and steps the envs while the
+device computes. Metrics are fetched from the device every `log_every` updates only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import io
+import json
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tqdm
+import tyro
+
+from twister_jax import config as configs
+from twister_jax.agent import Agent, TrainState, make_agent
+from twister_jax.checkpoint import (
+    Checkpointer,
+    CheckpointMismatch,
+    RunMismatch,
+    check_run_config,
+    numpy_rng_state,
+    set_numpy_rng_state,
+)
+from twister_jax.config import TrainConfig
+from twister_jax.envs import ENV_FAMILIES, make_env
+from twister_jax.envs.atari import human_normalized_score
+from twister_jax.envs.base import VecEnv
+from twister_jax.logs import Logger, open_loop_grid
+from twister_jax.networks import preprocess_action
+from twister_jax.replay import Replay
+from twister_jax.types import Batch
+
+LOSS_KEYS = ("wm/loss", "wm/reconstruction", "wm/reward", "wm/continue", "wm/kl", "wm/cpc",
+             "ac/actor_loss", "ac/critic_loss")
+
+
+class UsageError(ValueError):
+    """A bad command-line value or a logdir that cannot be used: reported in one line, exit 2."""
+
+
+class NonFiniteLoss(RuntimeError):
+    """A loss became NaN or Inf: the run stops, keeping its last good checkpoint."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Acting and evaluation.
+
+
+def to_env_actions(action: np.ndarray, discrete: bool) -> np.ndarray:
+    """Agent actions [N, A] (one-hot or continuous) -> what `VecEnv.step` takes."""
+    return action.argmax(-1) if discrete else np.clip(action, -1.0, 1.0)
+
+
+def random_actions(rng: np.random.Generator, n: int, spec) -> np.ndarray:
+    """Uniform random actions [N, A], one-hot for discrete action spaces."""
+    if spec.discrete:
+        return np.eye(spec.dim, dtype=np.float32)[rng.integers(0, spec.dim, n)]
+    return rng.uniform(-1.0, 1.0, (n, spec.dim)).astype(np.float32)
+
+
+def evaluate(agent: Agent, state: TrainState, env: VecEnv, episodes: int, key: jax.Array,
+             record: bool = False) -> tuple[list[float], np.ndarray | None]:
+    """Greedy episodes over the env's parallel sub-envs: each runs ceil(episodes / N) of them.
+
+    Returns the first `episodes` returns in sub-env order and, if `record`, the frames
+    [T, 64, 64, 3] of sub-env 0's first episode.
+    """
+    n = env.num_envs
+    quota = math.ceil(episodes / n)
+    results: list[list[float]] = [[] for _ in range(n)]
+    ret = np.zeros(n)
+    frames: list[np.ndarray] = []
+    pstate = agent.initial_policy_state(n)
+    ts = env.reset()
+    step = 0
+    while min(len(r) for r in results) < quota:
+        action, pstate = agent.policy_step(state.wm_params, state.actor_params, pstate, ts.obs,
+                                           ts.is_first, jax.random.fold_in(key, step), True)
+        if record and not results[0]:
+            frames.append(ts.obs[0])
+        ts = env.step(to_env_actions(np.asarray(action), agent.discrete))
+        ret += ts.reward
+        for i in np.flatnonzero(ts.is_last):
+            if len(results[i]) < quota:
+                results[i].append(float(ret[i]))
+            ret[i] = 0.0
+        step += 1
+    returns = [r for i in range(quota) for r in (res[i] for res in results)][:episodes]
+    return returns, (np.stack(frames) if record and frames else None)
+
+
+def score_entry(env_name: str, returns: list[float]) -> dict[str, float]:
+    entry = {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+             "episodes": len(returns)}
+    family, task = env_name.split(":", 1)
+    if family == "atari":
+        entry["human_normalized"] = human_normalized_score(task, entry["return_mean"])
+    return entry
+
+
+# ---------------------------------------------------------------------------------------------
+# The training loop.
+
+
+class MetricBuffer:
+    """Device metrics of recent updates, fetched together (one host sync per fetch)."""
+
+    def __init__(self):
+        self.items: list[tuple[int, dict]] = []
+
+    def add(self, update: int, metrics: dict) -> None:
+        self.items.append((update, metrics))
+
+    def fetch(self) -> tuple[int, dict[str, float]] | None:
+        """Mean of the buffered updates; raises NonFiniteLoss naming the first bad update."""
+        if not self.items:
+            return None
+        items, self.items = jax.device_get(self.items), []
+        for update, metrics in items:
+            for name in LOSS_KEYS:
+                if name in metrics and not np.isfinite(metrics[name]):
+                    raise NonFiniteLoss(f"{name} is {metrics[name]} at update {update}")
+            bad = [k for k, v in metrics.items() if not np.all(np.isfinite(v))]
+            if bad:
+                raise NonFiniteLoss(f"{bad[0]} is not finite at update {update}")
+        keys = items[-1][1].keys()
+        return items[-1][0], {k: float(np.mean([m[k] for _, m in items])) for k in keys}
+
+
+def to_device(batch: Batch) -> Batch:
+    return jax.device_put(batch)
+
+
+def config_to_dict(cfg) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Run (or resume) training; returns the final evaluation's score entry."""
+    logdir = cfg.logdir or os.path.join("logs", f"{cfg.env.replace(':', '-')}-{cfg.preset}"
+                                                f"-seed{cfg.seed}")
+    try:
+        env = make_env(cfg.env, cfg.num_envs, cfg.seed)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    os.makedirs(logdir, exist_ok=True)
+    try:
+        check_run_config(logdir, config_to_dict(dataclasses.replace(cfg, logdir=logdir)),
+                         keys_that_may_differ=("steps", "logdir"))
+    except RunMismatch as e:
+        raise UsageError(f"{logdir} belongs to a different run: {e}") from None
+
+    eval_env = make_env(cfg.env, cfg.eval_envs, cfg.seed + 1_000_003)
+    spec = env.action_spec
+    agent = make_agent(cfg.agent, spec)
+    root = jax.random.PRNGKey(cfg.seed)
+    key_init, key_train, key_act, key_eval = jax.random.split(root, 4)
+    state = agent.init(key_init)
+    replay = Replay(cfg.replay_capacity, cfg.num_envs, env.obs_shape, spec.dim,
+                    cfg.agent.seq_len, cfg.seed)
+    host_rng = np.random.default_rng(cfg.seed)
+    ckpt = Checkpointer(os.path.join(logdir, "checkpoints"))
+    counters = {"agent_steps": 0, "updates": 0, "episodes": 0, "update_credit": 0.0}
+    if ckpt.latest_step() is not None:
+        try:
+            state, meta = ckpt.restore(state)
+        except CheckpointMismatch as e:
+            raise UsageError(f"the checkpoint in {logdir} is from another config: {e}") from None
+        counters.update(meta["counters"])
+        set_numpy_rng_state(host_rng, meta["host_rng"])
+        if cfg.save_replay and not ckpt.restore_replay(replay):
+            print(f"note: no replay saved in {logdir}; refilling from scratch", file=sys.stderr)
+        print(f"resuming {logdir} at agent step {counters['agent_steps']}", file=sys.stderr)
+
+    logger = Logger(logdir)
+    metrics_buf = MetricBuffer()
+    prefill = max(cfg.prefill, cfg.agent.seq_len)
+    pstate = agent.initial_policy_state(cfg.num_envs)
+    ts = env.reset()  # a resumed run starts new episodes; its replay streams stay continuous
+    ep_return, ep_length = np.zeros(cfg.num_envs), np.zeros(cfg.num_envs, int)
+    next_batch = None
+    last_eval = counters["agent_steps"] // cfg.eval_every if cfg.eval_every else 0
+    last_ckpt = counters["agent_steps"] // cfg.checkpoint_every
+    start_time, start_steps = time.time(), counters["agent_steps"]
+
+    def save_checkpoint():
+        flush()
+        meta = {"counters": counters, "host_rng": numpy_rng_state(host_rng)}
+        ckpt.save(counters["agent_steps"], state, meta, replay if cfg.save_replay else None)
+
+    def flush():
+        fetched = metrics_buf.fetch()
+        if fetched:
+            update, values = fetched
+            fps = (counters["agent_steps"] - start_steps) / max(time.time() - start_time, 1e-6)
+            logger.scalars(counters["agent_steps"], {**values, "updates": update,
+                                                     "agent_steps_per_s": fps})
+            bar.set_postfix(loss=f"{values['wm/loss']:.1f}", refresh=False)
+
+    def run_eval(final: bool):
+        episodes = cfg.final_eval_episodes if final else cfg.eval_episodes
+        key = jax.random.fold_in(key_eval, counters["agent_steps"])
+        returns, frames = evaluate(agent, state, eval_env, episodes, key, record=cfg.video)
+        entry = {**score_entry(cfg.env, returns), "final": final}
+        logger.scalars(counters["agent_steps"], entry, stream="scores")
+        if cfg.video and frames is not None:
+            logger.video("eval", frames, counters["agent_steps"])
+        if cfg.video and len(replay) >= cfg.agent.seq_len:
+            sample = replay.sample(min(4, cfg.agent.batch_size))
+            context = min(5, cfg.agent.seq_len - 1)
+            model = agent.open_loop(state.wm_params, sample, context, key)
+            logger.image("open_loop", open_loop_grid(sample.obs, model, context),
+                         counters["agent_steps"])
+        bar.write(f"[{counters['agent_steps']}] {'final' if final else 'eval'} return "
+                  f"{entry['return_mean']:.2f} over {len(returns)} episodes")
+        return entry
+
+    bar = tqdm.tqdm(total=cfg.steps, initial=counters["agent_steps"], unit="step",
+                    dynamic_ncols=True, mininterval=2.0, smoothing=0.05, file=sys.stdout)
+    try:
+        while counters["agent_steps"] < cfg.steps:
+            key = jax.random.fold_in(key_act, counters["agent_steps"])
+            action, pstate = agent.policy_step(state.wm_params, state.actor_params, pstate,
+                                               ts.obs, ts.is_first, key, False)
+            if len(replay) < prefill:
+                # Execute and store a random action, and condition the model on that same action.
+                action = random_actions(host_rng, cfg.num_envs, spec)
+                pstate = pstate._replace(action=preprocess_action(jnp.asarray(action),
+                                                                  spec.discrete))
+            action = np.asarray(action)
+            replay.add(ts, action)
+
+            if len(replay) >= prefill:
+                counters["update_credit"] += cfg.updates_per_step * cfg.num_envs
+                while counters["update_credit"] >= 1.0:
+                    if next_batch is None:
+                        next_batch = to_device(replay.sample(cfg.agent.batch_size))
+                    key = jax.random.fold_in(key_train, counters["updates"])
+                    state, metrics = agent.train_step(state, next_batch, key)
+                    metrics_buf.add(counters["updates"], metrics)
+                    counters["updates"] += 1
+                    counters["update_credit"] -= 1.0
+                    next_batch = to_device(replay.sample(cfg.agent.batch_size))
+                    if counters["updates"] % cfg.log_every == 0:
+                        flush()
+
+            ts = env.step(to_env_actions(action, spec.discrete))
+            ep_return += ts.reward
+            ep_length += 1
+            for i in np.flatnonzero(ts.is_last):
+                counters["episodes"] += 1
+                logger.scalars(counters["agent_steps"], {"train/return": ep_return[i],
+                                                         "train/length": ep_length[i]},
+                               stream="episodes")
+                ep_return[i], ep_length[i] = 0.0, 0
+            counters["agent_steps"] += cfg.num_envs
+            bar.update(cfg.num_envs)
+
+            if cfg.eval_every and counters["agent_steps"] // cfg.eval_every > last_eval:
+                last_eval = counters["agent_steps"] // cfg.eval_every
+                run_eval(final=False)
+            if counters["agent_steps"] // cfg.checkpoint_every > last_ckpt:
+                last_ckpt = counters["agent_steps"] // cfg.checkpoint_every
+                save_checkpoint()
+        save_checkpoint()
+        final = run_eval(final=True)
+    finally:
+        bar.close()
+        logger.close()
+        env.close()
+        eval_env.close()
+    with open(os.path.join(logdir, "final.json"), "w") as f:
+        json.dump({"env": cfg.env, "seed": cfg.seed, "agent_steps": counters["agent_steps"],
+                   "updates": counters["updates"], **final}, f, indent=2)
+    return final
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line.
+
+
+def parse_config(argv: list[str]) -> TrainConfig:
+    """Preset from --preset or the env family, then every other flag overrides a field."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--env", default=TrainConfig.env)
+    pre.add_argument("--preset", default=None)
+    known, _ = pre.parse_known_args(argv)
+    family = known.env.split(":", 1)[0]
+    if ":" not in known.env or family not in ENV_FAMILIES:
+        raise UsageError(f"unknown environment {known.env!r}: expected family:task with family "
+                         f"one of {', '.join(ENV_FAMILIES)} (e.g. atari:pong, dmc:walker_run, "
+                         f"builtin:catch)")
+    preset = known.preset or configs.DEFAULT_PRESET[family]
+    if preset not in configs.PRESETS:
+        raise UsageError(f"unknown preset {preset!r}: choose one of "
+                         f"{', '.join(configs.PRESETS)}")
+    default = configs.PRESETS[preset](known.env)
+    return cli(TrainConfig, default, argv, __doc__)
+
+
+BOX = "\u2502\u256d\u256e\u2570\u256f\u2500 "
+
+
+def cli(cls, default, argv: list[str], description: str):
+    """tyro over a dataclass, with its boxed error panel condensed into one UsageError line."""
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(cls, default=default, args=argv, description=description)
+    except SystemExit as e:
+        if not e.code:
+            raise
+        # The panel: a title line, the message, a rule, then help text; keep the message.
+        message = []
+        for line in err.getvalue().splitlines()[1:]:
+            text = line.strip(BOX)
+            if not text and line.strip(" \u2502"):
+                break  # the rule under the message
+            if text:
+                message.append(text)
+        raise UsageError(" ".join(message or ["invalid arguments"]) + " (see --help)") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        cfg = parse_config(argv)
+        train(cfg)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except NonFiniteLoss as e:
+        print(f"error: stopped: {e}; the last good checkpoint is kept", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

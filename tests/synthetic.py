@@ -1,0 +1,32 @@
+"""Synthetic pixel sequences whose future depends on the actions."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from twister_jax.types import Batch
+
+GRID, CELL = 8, 8
+# stay, up, down, left, right
+MOVES = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])
+NUM_ACTIONS = len(MOVES)
+
+
+def moving_dot_batch(rng: np.random.Generator, B: int, T: int) -> Batch:
+    """A white 8x8 dot on an 8x8 torus grid, moved by uniformly random actions, over a
+    per-sequence background colour. The position at t + k is known only given a_t..a_{t+k-1}."""
+    actions = rng.integers(0, NUM_ACTIONS, (B, T))
+    start = rng.integers(0, GRID, (B, 1, 2))
+    steps = np.concatenate([np.zeros((B, 1, 2), int), MOVES[actions[:, :-1]]], axis=1)
+    pos = (start + np.cumsum(steps, axis=1)) % GRID  # (B, T, 2): position at t
+    background = rng.integers(0, 160, (B, 1, 1, 1, 3))
+    obs = np.broadcast_to(background, (B, T, 64, 64, 3)).astype(np.uint8).copy()
+    rows = pos[..., 0, None] * CELL + np.arange(CELL)  # (B, T, CELL)
+    cols = pos[..., 1, None] * CELL + np.arange(CELL)
+    b, t = np.meshgrid(np.arange(B), np.arange(T), indexing="ij")
+    obs[b[..., None, None], t[..., None, None], rows[..., :, None], cols[..., None, :]] = 255
+    first = np.zeros((B, T), bool)
+    first[:, 0] = True
+    return Batch(obs=obs, action=np.eye(NUM_ACTIONS, dtype=np.float32)[actions],
+                 reward=(pos[..., 0] == 0).astype(np.float32), is_first=first,
+                 is_terminal=np.zeros((B, T), bool))

@@ -1,0 +1,83 @@
+"""Logger files (jsonl, GIF, PNG, TensorBoard) and the open-loop grid."""
+
+from __future__ import annotations
+
+import glob
+import os
+
+import imageio.v3 as iio
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from twister_jax.logs import SEPARATOR_RGB, Logger, open_loop_grid, read_jsonl
+
+
+def test_scalars_write_json_lines(tmp_path):
+    with Logger(tmp_path, tensorboard=False) as log:
+        log.scalars(1, {"a": 1, "b": np.float32(2.5), "c": jnp.array(3.0), "n": float("nan")})
+        log.scalars(2, {"a": 2})
+        log.scalars(2, {"return": 10.0}, stream="episode")
+        # Written through at once, before close.
+        assert len(read_jsonl(tmp_path / "metrics.jsonl")) == 2
+    assert read_jsonl(tmp_path / "metrics.jsonl") == [
+        {"step": 1, "a": 1.0, "b": 2.5, "c": 3.0, "n": None}, {"step": 2, "a": 2.0}]
+    assert read_jsonl(tmp_path / "episode.jsonl") == [{"step": 2, "return": 10.0}]
+    with Logger(tmp_path, tensorboard=False) as log, pytest.raises(ValueError, match="'v'"):
+        log.scalars(3, {"v": np.zeros(2)})
+
+
+def test_resumed_logger_appends(tmp_path):
+    with Logger(tmp_path, tensorboard=False) as log:
+        log.scalars(1, {"a": 1.0})
+    with open(tmp_path / "metrics.jsonl", "a") as f:
+        f.write('{"step": 2, "a"')  # a line cut short by a crash
+    with Logger(tmp_path, tensorboard=False) as log:
+        log.scalars(3, {"a": 3.0})
+    with pytest.warns(UserWarning, match="not JSON"):
+        rows = read_jsonl(tmp_path / "metrics.jsonl")
+    assert rows == [{"step": 1, "a": 1.0}, {"step": 3, "a": 3.0}]
+
+
+def test_video_is_a_readable_gif(tmp_path):
+    frames = np.random.default_rng(0).integers(0, 256, (6, 64, 64, 3), dtype=np.uint8)
+    with Logger(tmp_path, tensorboard=False) as log:
+        path = log.video("policy", frames, step=40, fps=10)
+    assert path == os.path.join(tmp_path, "videos", "policy_40.gif")
+    read = iio.imread(path, index=None)
+    assert read.shape[:3] == (6, 128, 128)  # upscaled twice, nearest
+
+
+def test_tensorboard_and_image(tmp_path):
+    image = np.random.default_rng(0).integers(0, 256, (20, 30, 3), dtype=np.uint8)
+    with Logger(tmp_path) as log:
+        log.scalars(1, {"loss": 0.5, "grad_norm/wm": 1.0})
+        path = log.image("open_loop", image, step=1)
+    np.testing.assert_array_equal(iio.imread(path), image)
+    events = glob.glob(str(tmp_path / "tb" / "events.out.tfevents.*"))
+    assert len(events) == 1 and os.path.getsize(events[0]) > 0
+
+
+def test_open_loop_grid_layout():
+    n, t, context, sep = 2, 5, 2, 2
+    rng = np.random.default_rng(0)
+    truth = rng.integers(0, 256, (n, t, 64, 64, 3), dtype=np.uint8)
+    model = truth.copy()
+    model[:, context:] = 0  # predictions that are all black
+    grid = open_loop_grid(truth, model.astype(np.float32), context)
+    assert grid.dtype == np.uint8
+    assert grid.shape == (n * 3 * 64 + (n - 1) * sep, t * 64 + sep, 3)
+    x = context * 64
+    np.testing.assert_array_equal(grid[:, x:x + sep], np.broadcast_to(SEPARATOR_RGB, (
+        grid.shape[0], sep, 3)))
+    # Sample 0: truth row, model row, difference row; frame 3 sits right of the separator.
+    np.testing.assert_array_equal(grid[0:64, 0:64], truth[0, 0])
+    np.testing.assert_array_equal(grid[0:64, x + sep + 64:x + sep + 128], truth[0, 3])
+    np.testing.assert_array_equal(grid[64:128, x + sep:], 0)
+    np.testing.assert_array_equal(grid[128:192, :x], 0)  # context frames match exactly
+    np.testing.assert_array_equal(grid[128:192, x + sep:x + sep + 64], truth[0, 2])
+    # White rows part the samples; sample 1 starts below them.
+    np.testing.assert_array_equal(grid[192:192 + sep, :x], 255)
+    np.testing.assert_array_equal(grid[192 + sep:256 + sep, 0:64], truth[1, 0])
+    with pytest.raises(ValueError, match="context"):
+        open_loop_grid(truth, model, t + 1)
