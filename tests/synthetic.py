@@ -30,3 +30,19 @@ def moving_dot_batch(rng: np.random.Generator, B: int, T: int) -> Batch:
     return Batch(obs=obs, action=np.eye(NUM_ACTIONS, dtype=np.float32)[actions],
                  reward=(pos[..., 0] == 0).astype(np.float32), is_first=first,
                  is_terminal=np.zeros((B, T), bool))
+
+
+def moving_dot_latents(rng: np.random.Generator, B: int, T: int, num_latents: int,
+                       num_classes: int, grid: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The same dynamics as `moving_dot_batch` in latent space: one-hot latents [B, T, L*C]
+    coding the dot's row (latent 0), column (latent 1) and a per-sequence id (latent 2), with
+    uniformly random actions [B, T, 5]."""
+    actions = rng.integers(0, NUM_ACTIONS, (B, T))
+    start = rng.integers(0, grid, (B, 1, 2))
+    steps = np.concatenate([np.zeros((B, 1, 2), int), MOVES[actions[:, :-1]]], axis=1)
+    pos = (start + np.cumsum(steps, axis=1)) % grid
+    index = np.zeros((B, T, num_latents), int)
+    index[..., 0], index[..., 1] = pos[..., 0], pos[..., 1]
+    index[..., 2] = rng.integers(0, num_classes, (B, 1))
+    z = np.eye(num_classes, dtype=np.float32)[index].reshape(B, T, num_latents * num_classes)
+    return z, np.eye(NUM_ACTIONS, dtype=np.float32)[actions]
