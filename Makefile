@@ -6,7 +6,9 @@ STAMP := $(VENV)/.installed
 # Headless EGL rendering for the DeepMind Control Suite (Mesa on a CPU, the NVIDIA driver on a GPU).
 APT_PACKAGES := libegl1 libopengl0 libgl1-mesa-dri
 HAS_GPU := $(shell nvidia-smi -L >/dev/null 2>&1 && echo 1)
-JAX_EXTRA := $(if $(HAS_GPU),"jax[cuda13]>=0.10,<0.12",)
+ifeq ($(HAS_GPU),1)
+JAX_EXTRA := "jax[cuda13]>=0.10,<0.12"
+endif
 TRAIN_ARGS ?= $(if $(HAS_GPU),--env atari:pong,--env builtin:catch --preset debug)
 export MUJOCO_GL ?= egl
 

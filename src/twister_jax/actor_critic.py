@@ -11,8 +11,6 @@ The values v_t that bootstrap the returns come from the online critic (stop-grad
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-
 from twister_jax import dists, losses
 from twister_jax.config import ActorCriticConfig
 from twister_jax.imagine import Trajectory

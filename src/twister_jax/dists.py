@@ -27,7 +27,8 @@ def mode_onehot(logits: jnp.ndarray) -> jnp.ndarray:
 
 
 def normal_params(out: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Actor output [..., 2A] -> (mean = tanh(mu), std = 0.9 sigmoid(s + 2) + 0.1), each [..., A]."""
+    """Actor output [..., 2A] -> (mean = tanh(mu), std = 0.9 sigmoid(s + 2) + 0.1), each [..., A].
+    """
     mu, s = jnp.split(out.astype(jnp.float32), 2, axis=-1)
     return jnp.tanh(mu), 0.9 * jax.nn.sigmoid(s + 2.0) + 0.1
 

@@ -41,8 +41,8 @@ class WorldModel(nn.Module):
         dtype = jnp.dtype(c.compute_dtype)
         self.encoder = Encoder(c.encoder_channels, c.latent_dim, c.ln_eps, dtype)
         self.decoder = Decoder(c.encoder_channels, c.image_size, c.ln_eps, dtype)
-        self.tssm = TSSM(c.latent_dim, c.num_classes, c.width, c.num_blocks, c.num_heads, c.ff_dim, c.context,
-                         c.dropout, c.ln_eps, c.transformer_ln_eps, dtype)
+        self.tssm = TSSM(c.latent_dim, c.num_classes, c.width, c.num_blocks, c.num_heads,
+                         c.ff_dim, c.context, c.dropout, c.ln_eps, c.transformer_ln_eps, dtype)
         self.dynamics = nn.Dense(c.latent_dim, kernel_init=dense_init, dtype=dtype)
         self.reward_head = MLP(c.num_bins, c.mlp_units, c.mlp_layers, True, c.ln_eps, dtype)
         self.continue_head = MLP(1, c.mlp_units, c.mlp_layers, False, c.ln_eps, dtype)

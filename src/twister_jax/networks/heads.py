@@ -35,7 +35,8 @@ class MLP(nn.Module):
 
 
 class CPCHead(nn.Module):
-    """Linear -> ELU -> Linear -> ELU with biases and no norm (AC-CPC predictor or representation)."""
+    """Linear -> ELU -> Linear -> ELU, with biases and no norm: an AC-CPC predictor or
+    representation head."""
 
     units: int = 512
     dtype: jnp.dtype = jnp.float32

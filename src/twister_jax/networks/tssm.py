@@ -23,7 +23,8 @@ NEG_INF = -1e30
 
 
 def sinusoid_encoding(distances: np.ndarray, width: int) -> np.ndarray:
-    """[n] distances -> [n, width] encodings, [sin(d w_i), cos(d w_i)] with w_i = 10000^(-2i/width)."""
+    """[n] distances -> [n, width] encodings [sin(d w_i), cos(d w_i)], w_i = 10000^(-2i/width).
+    """
     inv_freq = 1.0 / (10000.0 ** (np.arange(0, width, 2, dtype=np.float64) / width))
     angles = distances.astype(np.float64)[:, None] * inv_freq[None, :]
     return np.concatenate([np.sin(angles), np.cos(angles)], axis=-1).astype(np.float32)
@@ -64,7 +65,8 @@ class RelativeAttention(nn.Module):
     @nn.compact
     def __call__(self, x, memory, mask, dist, deterministic: bool):
         """x [N, Tq, D]; memory None or (k, v) [N, M, heads, d_head]; mask [N, Tq, M + Tq] bool;
-        dist [Tq, M + Tq] int32 in [0, context]. Returns (out [N, Tq, D], (k, v) of the new tokens)."""
+        dist [Tq, M + Tq] int32 in [0, context].
+        Returns (out [N, Tq, D], (k, v) of the new tokens)."""
         n, tq, _ = x.shape
         heads, dh = self.num_heads, self.width // self.num_heads
         qkv = nn.Dense(3 * self.width, kernel_init=dense_init, dtype=self.dtype, name="qkv")(x)
@@ -142,9 +144,11 @@ class TSSM(nn.Module):
         # LayerNorm's gradient explode at initialisation).
         self.initial_latent = self.param(
             "initial_latent", nn.initializers.constant(1.0 / self.num_classes), (self.latent_dim,))
-        self.mix_in = nn.Dense(self.width, use_bias=False, kernel_init=dense_init, dtype=self.dtype)
+        dense = lambda: nn.Dense(self.width, use_bias=False, kernel_init=dense_init,
+                                 dtype=self.dtype)
+        self.mix_in = dense()
         self.mix_ln_in = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)
-        self.mix_out = nn.Dense(self.width, use_bias=False, kernel_init=dense_init, dtype=self.dtype)
+        self.mix_out = dense()
         self.mix_ln_out = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)
         self.blocks = [
             Block(self.width, self.num_heads, self.ff_dim, self.context, self.dropout,
