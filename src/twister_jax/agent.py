@@ -92,7 +92,7 @@ class Agent:
         wm_params = optax.apply_updates(state.wm_params, updates)
 
         traj = imagine(wm_params, state.actor_params, posterior, key_imag, nets, cfg.ac.horizon,
-                       self.discrete)
+                       self.discrete, cfg.ac.unroll)
         ac_grad_fn = jax.value_and_grad(actor_critic_loss, argnums=(0, 1), has_aux=True)
         (_, (ac_metrics, scale)), (actor_grads, critic_grads) = ac_grad_fn(
             state.actor_params, state.critic_params, state.slow_critic_params,

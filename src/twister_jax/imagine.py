@@ -55,7 +55,7 @@ def start_caches(posterior: Posterior, context: int) -> KVCache:
 
 
 def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, networks: Networks,
-            horizon: int, discrete: bool) -> Trajectory:
+            horizon: int, discrete: bool, unroll: int = 1) -> Trajectory:
     """Roll out `horizon` steps from all B*T posterior states with `lax.scan`."""
     wm = networks.world_model
     context = wm.config.context
@@ -76,7 +76,8 @@ def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, netwo
         z = flat(jax.lax.stop_gradient(dists.sample_onehot(key_latent, prior_logits)))
         return ImagineCarry(z, h, cache), (jnp.concatenate([z, h.astype(z.dtype)], -1), action)
 
-    _, (feats, actions) = jax.lax.scan(step, start, jax.random.split(key, horizon))
+    _, (feats, actions) = jax.lax.scan(step, start, jax.random.split(key, horizon),
+                                       unroll=unroll)
     feat0 = jnp.concatenate([start.z, start.h.astype(start.z.dtype)], axis=-1)
     feat = jnp.concatenate([feat0[None], feats], axis=0)  # (H+1, N, F)
     reward = losses.twohot_mean(apply(WorldModel.reward, feats), networks.bins)  # (H, N)

@@ -56,7 +56,15 @@ def world_model_loss(params, batch: Batch, key: jax.Array, networks: Networks,
     key_drop, key_post, key_prior, key_crop, key_aug = jax.random.split(key, 5)
     apply = lambda method, *a, **kw: wm.apply({"params": params}, *a, method=method, **kw)
 
-    post_logits = apply(WorldModel.encode, batch.obs)  # (B, T, L, C)
+    use_cpc = lc.cpc_scale > 0
+    if use_cpc and lc.augment:
+        # One encoder pass over the frames and their augmented views together.
+        views = random_resized_crop(key_crop, batch.obs, lc.crop_scale, lc.crop_ratio)
+        both = jnp.concatenate([batch.obs.astype(jnp.float32), views], axis=0)
+        post_logits, aug_logits = jnp.split(apply(WorldModel.encode, both), 2, axis=0)
+    else:
+        post_logits = apply(WorldModel.encode, batch.obs)  # (B, T, L, C)
+        aug_logits = post_logits  # an independent sample of the same posterior
     z = flat(sample_onehot(key_post, post_logits))  # (B, T, L*C)
     action = preprocess_action(jnp.asarray(batch.action, jnp.float32), discrete)
     first = jnp.asarray(batch.is_first).at[:, 0].set(True)
@@ -86,13 +94,10 @@ def world_model_loss(params, batch: Batch, key: jax.Array, networks: Networks,
             jax.nn.softmax(prior_logits) * jax.nn.log_softmax(prior_logits), (-2, -1)).mean(),
     }
 
-    if lc.cpc_scale > 0:
+    if use_cpc:
         z_hat = flat(sample_onehot(key_prior, prior_logits))
         feat_hat = jnp.concatenate([z_hat, h.astype(z_hat.dtype)], axis=-1)
-        views = batch.obs
-        if lc.augment:
-            views = random_resized_crop(key_crop, batch.obs, lc.crop_scale, lc.crop_ratio)
-        z_aug = flat(sample_onehot(key_aug, apply(WorldModel.encode, views)))
+        z_aug = flat(sample_onehot(key_aug, aug_logits))
         preds, targets = apply(WorldModel.cpc, feat_hat, action, z_aug)
         decay = lc.cpc_decay if lc.cpc_weighting == "geometric" else None
         weights = losses.cpc_weights(len(preds), decay)
