@@ -15,6 +15,7 @@ import io
 import json
 import math
 import os
+import pathlib
 import sys
 import time
 from typing import Any
@@ -28,6 +29,7 @@ import tyro
 from twister_jax import config as configs
 from twister_jax.agent import Agent, TrainState, make_agent
 from twister_jax.checkpoint import (
+    CONFIG_FILE,
     Checkpointer,
     CheckpointMismatch,
     RunMismatch,
@@ -44,7 +46,8 @@ from twister_jax.networks import preprocess_action
 from twister_jax.replay import Replay
 from twister_jax.types import Batch
 
-LOSS_KEYS = ("wm/loss", "wm/reconstruction", "wm/reward", "wm/continue", "wm/kl", "wm/cpc",
+# The terms before the totals, so that a non-finite loss is reported by the term that caused it.
+LOSS_KEYS = ("wm/reconstruction", "wm/reward", "wm/continue", "wm/kl", "wm/cpc", "wm/loss",
              "ac/actor_loss", "ac/critic_loss")
 
 
@@ -149,8 +152,24 @@ def config_to_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
+def put_back(path: pathlib.Path, old: tuple[bytes, os.stat_result] | None) -> None:
+    """Undoes a write of `path`: its old (bytes, stat) back, mtime included; None removes it."""
+    if old is None:
+        path.unlink()
+        return
+    path.write_bytes(old[0])
+    os.utime(path, ns=(old[1].st_atime_ns, old[1].st_mtime_ns))
+
+
+def use_compile_cache(path: str) -> None:
+    """Turns on JAX's persistent compilation cache at `path`, unless one is already set."""
+    if path and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(path))
+
+
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run (or resume) training; returns the final evaluation's score entry."""
+    use_compile_cache(cfg.compile_cache)
     logdir = cfg.logdir or os.path.join("logs", f"{cfg.env.replace(':', '-')}-{cfg.preset}"
                                                 f"-seed{cfg.seed}")
     try:
@@ -158,9 +177,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     except ValueError as e:
         raise UsageError(str(e)) from None
     os.makedirs(logdir, exist_ok=True)
+    config_path = pathlib.Path(logdir, CONFIG_FILE)
+    old_config = (config_path.read_bytes(), config_path.stat()) if config_path.exists() else None
     try:
         check_run_config(logdir, config_to_dict(dataclasses.replace(cfg, logdir=logdir)),
-                         keys_that_may_differ=("steps", "logdir"))
+                         keys_that_may_differ=("steps", "logdir", "compile_cache"))
     except RunMismatch as e:
         raise UsageError(f"{logdir} belongs to a different run: {e}") from None
 
@@ -179,6 +200,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         try:
             state, meta = ckpt.restore(state)
         except CheckpointMismatch as e:
+            put_back(config_path, old_config)  # a refused run leaves the logdir as it was
             raise UsageError(f"the checkpoint in {logdir} is from another config: {e}") from None
         counters.update(meta["counters"])
         set_numpy_rng_state(host_rng, meta["host_rng"])
@@ -260,7 +282,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
             ts = env.step(to_env_actions(action, spec.discrete))
             ep_return += ts.reward
-            ep_length += 1
+            ep_length += ~ts.is_first  # an automatic reset's step is no step of an episode
             for i in np.flatnonzero(ts.is_last):
                 counters["episodes"] += 1
                 logger.scalars(counters["agent_steps"], {"train/return": ep_return[i],

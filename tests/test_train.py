@@ -1,0 +1,374 @@
+"""The training runtime end to end: smoke runs, resume after SIGKILL, bad inputs, NaN, determinism.
+
+Lean on a 2-core CPU: one tiny builtin:catch run (trained in process, once per session, shared
+with test_evaluate.py) serves most tests, and every process of the session shares one persistent
+compilation cache, so each program is compiled once. Subprocesses only where the process itself
+is under test (the command line, exit codes, SIGKILL).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from jax.experimental.compilation_cache import compilation_cache as jax_cache
+
+from twister_jax import train
+from twister_jax.agent import make_agent
+from twister_jax.checkpoint import Checkpointer
+from twister_jax.envs import catch as catch_lib
+from twister_jax.logs import read_jsonl
+
+TINY = {
+    "env": "builtin:catch", "preset": "debug", "prefill": 32,
+    "updates-per-step": 1, "log-every": 1, "eval-every": 0, "final-eval-episodes": 2,
+    "eval-envs": 1, "no-video": None,
+}
+"""A catch run of a few updates with an update logged each time (the debug agent as in the
+learning test below, so that both use the same compiled programs)."""
+TINY_STEPS = 52  # updates at agent steps 31..51 (replay >= prefill): 21 updates
+TMP_SUFFIX = ".orbax-checkpoint-tmp"  # what orbax appends to a step folder while writing it
+CLI_TIMEOUT = 480
+
+
+def tiny_args(**overrides) -> list[str]:
+    """TINY as flags, with `overrides` (name_with_underscores=value) replacing or adding flags."""
+    flags = {**TINY, **{k.replace("_", "-"): v for k, v in overrides.items()}}
+    args = []
+    for name, value in flags.items():
+        args += [f"--{name}"] + ([] if value is None else [str(value)])
+    return args
+
+
+# ---------------------------------------------------------------------------------------------
+# Shared by test_evaluate.py: the compilation cache, the CLI and the tiny run.
+
+
+def cache_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.getbasetemp() / "jax-cache"
+
+
+@contextlib.contextmanager
+def compilation_cache(path: Path):
+    """Compiled programs go to `path` and come back from it, in process and in subprocesses."""
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    old = {name: getattr(jax.config, name) for name in names}
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    jax_cache.reset_cache()  # re-read the config at the next compilation
+    try:
+        yield path
+    finally:
+        for name, value in old.items():
+            jax.config.update(name, value)
+        jax_cache.reset_cache()
+
+
+def run_cli(module: str, args: list[str], cache: Path,
+            timeout: float = CLI_TIMEOUT) -> subprocess.CompletedProcess:
+    """`python -m twister_jax.<module> args` with the session's compilation cache."""
+    return subprocess.run([sys.executable, "-m", f"twister_jax.{module}", *args],
+                          env=cli_env(cache), capture_output=True, text=True, timeout=timeout)
+
+
+def cli_env(cache: Path) -> dict[str, str]:
+    return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "MUJOCO_GL": "egl"}
+
+
+def tiny_run(tmp_path_factory) -> Path:
+    """The logdir of a TINY run of TINY_STEPS (checkpoints at 26 and 52), trained once."""
+    logdir = tmp_path_factory.getbasetemp() / "tiny-run"
+    if not (logdir / "final.json").exists():
+        shutil.rmtree(logdir, ignore_errors=True)  # a run that failed earlier in the session
+        train.train(train.parse_config(tiny_args(steps=TINY_STEPS, checkpoint_every=26,
+                                                 logdir=logdir)))
+    return logdir
+
+
+def snapshot(directory: Path) -> dict[str, tuple[int, bytes]]:
+    """Every file below `directory` by relative path: (mtime in ns, bytes)."""
+    return {str(p.relative_to(directory)): (p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def error_line(stderr: str) -> str:
+    """The one `error:` line of a refused command (no traceback); fails otherwise."""
+    assert "Traceback" not in stderr, stderr
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), stderr
+    return lines[0]
+
+
+def restore_latest(ckpt_dir: Path, args: list[str]):
+    """(step, state, meta) of the latest checkpoint, restored read-only into the run's shapes."""
+    cfg = train.parse_config(args)
+    agent = make_agent(cfg.agent, catch_lib.make_catch(1, 0).action_spec)
+    target = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
+    with Checkpointer(ckpt_dir, read_only=True) as ckpt:
+        step = ckpt.latest_step()
+        state, meta = ckpt.restore(target)
+    return step, state, meta
+
+
+def assert_finite(tree) -> None:
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module", autouse=True)
+def jax_compilation_cache(tmp_path_factory):
+    with compilation_cache(cache_dir(tmp_path_factory)) as path:
+        yield path
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    return tiny_run(tmp_path_factory)
+
+
+# The learning bar of the debug preset on catch: at least 3 catches in 4 over the final 64 greedy
+# episodes (return >= 0.5). The random policy, like any policy that ignores the ball, catches 1 in
+# 4 (return -0.5); for it to reach 48 catches in 64 has probability below 1e-14.
+LEARNED_RETURN = 0.5
+
+
+def test_debug_preset_learns_catch(tmp_path):
+    """`make train` on a CPU: the debug preset from scratch, as is."""
+    start = time.monotonic()
+    final = train.train(train.parse_config(["--env", "builtin:catch",
+                                            "--logdir", str(tmp_path / "run")]))
+    minutes = (time.monotonic() - start) / 60
+    scores = read_jsonl(tmp_path / "run" / "scores.jsonl")
+    print(f"catch, debug preset: {minutes:.1f} min, greedy returns "
+          f"{[(row['step'], row['return_mean']) for row in scores]}")
+    assert final["episodes"] == 64
+    assert final["return_mean"] >= LEARNED_RETURN > catch_lib.RANDOM_POLICY_RETURN
+
+
+def test_tiny_run_writes_its_logs(trained):
+    final = json.loads((trained / "final.json").read_text())
+    assert final["agent_steps"] == TINY_STEPS and final["updates"] == 21
+    assert final["episodes"] == 2 and final["return_mean"] in (-1.0, 0.0, 1.0)
+    config = json.loads((trained / "config.json").read_text())
+    assert config["steps"] == TINY_STEPS and config["prefill"] == 32
+    episodes = read_jsonl(trained / "episodes.jsonl")
+    assert len(episodes) >= 12  # catch episodes last 3 steps
+    assert all(row["train/return"] in (-1.0, 1.0) and row["train/length"] == 3
+               for row in episodes)
+    metrics = read_jsonl(trained / "metrics.jsonl")
+    assert [row["updates"] for row in metrics] == list(range(21))
+    assert all(np.isfinite(row[name]) for row in metrics for name in train.LOSS_KEYS)
+    assert len(read_jsonl(trained / "scores.jsonl")) == 1
+    assert any(p.name.startswith("events.out.tfevents") for p in (trained / "tb").iterdir())
+    with Checkpointer(trained / "checkpoints", read_only=True) as ckpt:
+        assert ckpt.all_steps() == [26, 52]
+
+
+@pytest.mark.parametrize("env, extra", [
+    ("atari:pong", []),
+    # One DMC episode is 500 agent steps at ~25 ms a rendered frame here: one episode, one env.
+    ("dmc:walker_run", []),
+])
+def test_smoke_cli(tmp_path, jax_compilation_cache, env, extra):
+    """The README's smoke command, with a short evaluation, writes the README's run layout."""
+    logdir = tmp_path / "run"
+    args = ["--env", env, "--preset", "debug", "--steps", "300", "--logdir", str(logdir),
+            "--updates-per-step", "0.1", "--eval-every", "0", "--final-eval-episodes", "1",
+            "--eval-envs", "1", *extra]
+    proc = run_cli("train", args, jax_compilation_cache)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+
+    config = json.loads((logdir / "config.json").read_text())
+    assert config["env"] == env and config["preset"] == "debug" and config["steps"] == 300
+    final = json.loads((logdir / "final.json").read_text())
+    assert final["agent_steps"] == 300 and final["updates"] > 0 and final["episodes"] == 1
+    metrics = read_jsonl(logdir / "metrics.jsonl")
+    assert metrics and all(np.isfinite(row["wm/loss"]) for row in metrics)
+    (score,) = read_jsonl(logdir / "scores.jsonl")
+    assert score["final"] and score["episodes"] == 1 and score["step"] == 300
+    assert ("human_normalized" in score) == env.startswith("atari:")
+    # No training episode ends within 300 steps here (Pong, DMC's 500 steps a sub-env), so
+    # episodes.jsonl is written once one does (see the catch run's test above).
+    events = [p for p in (logdir / "tb").iterdir() if p.name.startswith("events.out.tfevents")]
+    assert events and events[0].stat().st_size > 0
+    assert (logdir / "videos" / "eval_300.gif").stat().st_size > 0
+    assert (logdir / "images" / "open_loop_300.png").stat().st_size > 0
+    assert (logdir / "checkpoints" / "replay.npz").exists()
+    with Checkpointer(logdir / "checkpoints", read_only=True) as ckpt:
+        assert ckpt.all_steps() == [300]
+
+
+def completed_steps(ckpt_dir: Path) -> list[int]:
+    """Step folders orbax has renamed into place (a folder being written has TMP_SUFFIX)."""
+    if not ckpt_dir.exists():
+        return []
+    return sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit())
+
+
+def writing(ckpt_dir: Path) -> bool:
+    return ckpt_dir.exists() and any(p.name.endswith(TMP_SUFFIX) for p in ckpt_dir.iterdir())
+
+
+def test_resume_after_sigkill(tmp_path, jax_compilation_cache):
+    """Killed after its first checkpoint (mid-write of the next one when the poll catches it),
+    the same command resumes from the last complete checkpoint and finishes the budget."""
+    logdir, steps = tmp_path / "run", 160
+    args = tiny_args(steps=steps, checkpoint_every=40, updates_per_step=0.25, logdir=logdir)
+    ckpt_dir, stderr = logdir / "checkpoints", tmp_path / "stderr.txt"
+    with open(stderr, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "twister_jax.train", *args],
+                                env=cli_env(jax_compilation_cache), stdout=subprocess.DEVNULL,
+                                stderr=err)
+    try:
+        deadline = time.monotonic() + CLI_TIMEOUT
+        while not completed_steps(ckpt_dir):
+            assert proc.poll() is None, f"exited before a checkpoint: {stderr.read_text()}"
+            assert time.monotonic() < deadline, "no checkpoint in time"
+            time.sleep(0.02)
+        first = completed_steps(ckpt_dir)[0]
+        while not writing(ckpt_dir) and completed_steps(ckpt_dir) == [first]:
+            assert proc.poll() is None, "finished before it could be killed"
+            time.sleep(0.002)
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=60) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+    step, state, meta = restore_latest(ckpt_dir, args)
+    assert step in (40, 80) and meta["counters"]["agent_steps"] == step
+    assert_finite(state)
+
+    resumed = run_cli("train", args, jax_compilation_cache)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "Traceback" not in resumed.stderr
+    match = re.search(r"resuming .* at agent step (\d+)", resumed.stderr)
+    assert match and int(match.group(1)) == step > 0, resumed.stderr
+    final = json.loads((logdir / "final.json").read_text())
+    assert final["agent_steps"] == steps
+    assert completed_steps(ckpt_dir)[-1] == steps and not writing(ckpt_dir)
+
+
+BAD_INPUTS = {
+    "unknown family": ({"env": "foo:bar"}, ["unknown environment 'foo:bar'", "atari, dmc"]),
+    "unknown Atari game": ({"env": "atari:notagame"}, ["'notagame'", "pong"]),
+    "unknown DMC task": ({"env": "dmc:walker_fly"}, ["'walker_fly'", "walker_run"]),
+    "unknown preset": ({"preset": "nope"}, ["'nope'", "atari100k, dmc, debug"]),
+    "bad flag value": ({"steps": "abc"}, ["--steps", "abc"]),
+    "unknown flag": ({"no-such-flag": 1}, ["--no-such-flag"]),
+    "other config": ({"agent.model.width": 96}, ["different run", "'agent.model.width' is 64",
+                                                 "96 now"]),
+    "other seed": ({"seed": 1}, ["different run", "'seed' is 0"]),
+    "other env": ({"env": "atari:pong"}, ["different run", "'env' is 'builtin:catch'"]),
+}
+
+
+@pytest.mark.parametrize("overrides, expected", BAD_INPUTS.values(), ids=BAD_INPUTS.keys())
+def test_bad_input_is_refused_untouched(tmp_path, trained, capsys, overrides, expected):
+    logdir = tmp_path / "run"
+    shutil.copytree(trained, logdir)
+    before = snapshot(logdir)
+    args = tiny_args(steps=TINY_STEPS, checkpoint_every=26, logdir=logdir)  # the run's own flags
+    for name, value in overrides.items():  # replace a flag's value, or add the flag
+        flag = f"--{name}"
+        if flag in args:
+            args[args.index(flag) + 1] = str(value)
+        else:
+            args += [flag, str(value)]
+    capsys.readouterr()
+    assert train.main(args) == 2
+    line = error_line(capsys.readouterr().err)
+    for text in expected:
+        assert text in line
+    assert snapshot(logdir) == before
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--env", "foo:bar"], "unknown environment 'foo:bar'"),
+    (["--steps", "abc"], "--steps"),
+], ids=["unknown family", "bad flag value"])
+def test_cli_refuses_with_exit_code_2(jax_compilation_cache, args, expected):
+    proc = run_cli("train", args, jax_compilation_cache)
+    assert proc.returncode == 2
+    assert expected in error_line(proc.stderr)
+
+
+@pytest.mark.parametrize("with_config", [True, False], ids=["matching config.json", "no config"])
+def test_checkpoint_of_another_shape_is_refused(tmp_path, trained, capsys, with_config):
+    """The checkpoints of the tiny run under a config whose reward and critic heads have another
+    number of bins: config.json agrees (or is absent), so the checkpoint check refuses it."""
+    logdir = tmp_path / "run"
+    shutil.copytree(trained / "checkpoints", logdir / "checkpoints")
+    args = tiny_args(steps=TINY_STEPS, logdir=logdir, **{"agent.model.num-bins": 101})
+    if with_config:
+        config = train.config_to_dict(train.parse_config(args))
+        (logdir / "config.json").write_text(json.dumps(config))
+    before = snapshot(logdir)
+    capsys.readouterr()
+    assert train.main(args) == 2
+    line = error_line(capsys.readouterr().err)
+    assert "from another config" in line
+    assert "has shape (255,) in the checkpoint, (101,) in the target" in line
+    assert snapshot(logdir) == before
+
+
+def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, capsys, monkeypatch):
+    """NaN rewards from the ~40th agent step on: the first update that samples one stops the
+    run, naming the update and the reward loss; the checkpoint of step 36 stays the latest."""
+    step = catch_lib.CatchEnv.step
+    calls = []
+
+    def nan_reward_step(self, action):
+        calls.append(None)
+        result = step(self, action)
+        return result._replace(reward=float("nan")) if len(calls) > 35 else result
+
+    monkeypatch.setattr(catch_lib.CatchEnv, "step", nan_reward_step)
+    logdir = tmp_path / "run"
+    args = tiny_args(steps=96, checkpoint_every=36, logdir=logdir)
+    capsys.readouterr()
+    assert train.main(args) == 1
+    line = error_line(capsys.readouterr().err)
+    match = re.fullmatch(r"error: stopped: wm/reward is nan at update (\d+); the last good "
+                         r"checkpoint is kept", line)
+    assert match, line
+    assert not (logdir / "final.json").exists()
+
+    with Checkpointer(logdir / "checkpoints", read_only=True) as ckpt:
+        assert ckpt.all_steps() == [36]
+    saved_step, state, meta = restore_latest(logdir / "checkpoints", args)
+    assert saved_step == 36 and meta["counters"]["updates"] <= int(match.group(1))
+    assert_finite(state)
+
+
+def test_same_seed_same_first_20_updates(tmp_path, trained):
+    other = tmp_path / "run"
+    train.train(train.parse_config(tiny_args(steps=TINY_STEPS, checkpoint_every=26,
+                                             logdir=other)))
+
+    def first_updates(logdir: Path) -> list[dict]:
+        rows = [row for row in read_jsonl(logdir / "metrics.jsonl") if row["updates"] < 20]
+        for row in rows:
+            del row["agent_steps_per_s"]  # wall clock
+        return rows
+
+    a, b = first_updates(trained), first_updates(other)
+    assert len(a) == 20 and a == b
