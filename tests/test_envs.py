@@ -216,7 +216,7 @@ def test_dmc_names():
 
 def locate(obs: np.ndarray) -> tuple[tuple[int, int], int]:
     """(ball row, ball column) and paddle column, read from the pixels of one observation."""
-    grid = obs[:: catch_lib.CELL, :: catch_lib.CELL]  # (8, 8, 3): one pixel per cell
+    grid = obs[:: catch_lib.CELL, :: catch_lib.CELL]  # (4, 4, 3): one pixel per cell
     ball = np.argwhere((grid == catch_lib.BALL_COLOUR).all(-1))
     paddle = np.argwhere((grid == catch_lib.PADDLE_COLOUR).all(-1))
     paddle_col = int(paddle[0, 1]) if len(paddle) else int(ball[0, 1])  # under the ball
@@ -224,13 +224,13 @@ def locate(obs: np.ndarray) -> tuple[tuple[int, int], int]:
 
 
 def test_catch_rendering():
-    img = catch_lib.render(ball_row=2, ball_col=5, paddle_col=1)
+    img = catch_lib.render(ball_row=1, ball_col=3, paddle_col=1)
     assert img.shape == (64, 64, 3) and img.dtype == np.uint8
-    ball, paddle = img[16:24, 40:48], img[56:64, 8:16]  # row 2 col 5, row 7 col 1; 8 px a cell
-    np.testing.assert_array_equal(ball, np.broadcast_to(catch_lib.BALL_COLOUR, (8, 8, 3)))
-    np.testing.assert_array_equal(paddle, np.broadcast_to(catch_lib.PADDLE_COLOUR, (8, 8, 3)))
-    assert (img.reshape(-1, 3).any(-1)).sum() == 2 * 64  # two blocks, black elsewhere
-    assert locate(img) == ((2, 5), 1)
+    ball, paddle = img[16:32, 48:64], img[48:64, 16:32]  # row 1 col 3, row 3 col 1; 16 px a cell
+    np.testing.assert_array_equal(ball, np.broadcast_to(catch_lib.BALL_COLOUR, (16, 16, 3)))
+    np.testing.assert_array_equal(paddle, np.broadcast_to(catch_lib.PADDLE_COLOUR, (16, 16, 3)))
+    assert (img.reshape(-1, 3).any(-1)).sum() == 2 * 256  # two blocks, black elsewhere
+    assert locate(img) == ((1, 3), 1)
 
 
 def test_catch_rewards_and_auto_reset():
@@ -240,21 +240,21 @@ def test_catch_rewards_and_auto_reset():
     (row, col), paddle = locate(ts.obs[0])
     assert row == 0
     rewards = []
-    for step in range(1, 8):
+    for step in range(1, 4):
         ts = env.step(np.array([0]))  # always left
         rewards.append(ts.reward[0])
         assert locate(ts.obs[0])[0] == (step, col)
-        if step < 7:
+        if step < 3:
             assert locate(ts.obs[0])[1] == max(paddle - step, 0)
-        assert ts.is_last[0] == ts.is_terminal[0] == (step == 7)
-    assert rewards[:-1] == [0] * 6
+        assert ts.is_last[0] == ts.is_terminal[0] == (step == 3)
+    assert rewards[:-1] == [0] * 2
     assert rewards[-1] == (1.0 if col == 0 else -1.0)  # the paddle ends in column 0
     ts = env.step(np.array([2]))
     assert ts.is_first[0] and ts.reward[0] == 0 and locate(ts.obs[0])[0][0] == 0
 
 
 def test_catch_random_policy_return():
-    # 10,000 episodes: the standard error of the mean return is about 0.0066; 5 of them allowed.
+    # 10,000 episodes: the standard error of the mean return is about 0.0087; 4 of them allowed.
     env = make_env("builtin:catch", 100, seed=1)
     env.reset()
     rng = np.random.default_rng(0)
@@ -263,14 +263,14 @@ def test_catch_random_policy_return():
         ts = env.step(rng.integers(0, 3, 100))
         total += ts.reward.sum()
         episodes += ts.is_last.sum()
-    assert abs(total / episodes - catch_lib.RANDOM_POLICY_RETURN) < 0.033
+    assert abs(total / episodes - catch_lib.RANDOM_POLICY_RETURN) < 0.035
 
 
 def test_catch_scripted_policy_always_catches():
     env = make_env("builtin:catch", 8, seed=2)
     ts = env.reset()
     returns = []
-    for _ in range(8 * 30):
+    for _ in range(4 * 60):
         located = [locate(o) for o in ts.obs]
         actions = np.array([1 + np.sign(ball[1] - paddle) for ball, paddle in located])
         ts = env.step(actions.astype(np.int64))

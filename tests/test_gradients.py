@@ -42,7 +42,7 @@ def setup(loss_overrides=None, discrete=True):
 def wm_grads(agent, state, batch):
     fn = lambda p: world_model_loss(p, batch, jax.random.PRNGKey(1), agent.networks,
                                     agent.config, agent.discrete)[0]
-    return jax.grad(fn)(state.wm_params)
+    return jax.jit(jax.grad(fn))(state.wm_params)  # one compilation beats op-by-op dispatch
 
 
 @pytest.mark.parametrize("discrete", [True, False])
@@ -61,12 +61,13 @@ def test_actor_loss_moves_only_the_actor(discrete):
                                             agent.config.ac, discrete)
         return metrics["ac/actor_loss"], metrics["ac/critic_loss"]
 
-    g_wm, g_actor, g_critic = jax.grad(lambda *p: losses(*p)[0], argnums=(0, 1, 2))(
-        state.wm_params, state.actor_params, critic)
+    params = (state.wm_params, state.actor_params, critic)
+    g_wm, g_actor, g_critic = jax.jit(jax.grad(lambda *p: losses(*p)[0], argnums=(0, 1, 2)))(
+        *params)
     assert norm(g_actor) > 0
     assert norm(g_wm) == 0 and norm(g_critic) == 0
-    g_wm, g_actor, g_critic = jax.grad(lambda *p: losses(*p)[1], argnums=(0, 1, 2))(
-        state.wm_params, state.actor_params, critic)
+    g_wm, g_actor, g_critic = jax.jit(jax.grad(lambda *p: losses(*p)[1], argnums=(0, 1, 2)))(
+        *params)
     assert norm(g_critic) > 0
     assert norm(g_wm) == 0 and norm(g_actor) == 0
 

@@ -19,8 +19,8 @@ from twister_jax.world_model import shift_right, world_model_loss
 
 
 def test_world_model_loss_halves_on_a_fixed_batch():
-    """200 debug-size updates on one batch of moving-dot frames."""
-    config = debug_agent()
+    """200 debug-size updates on one batch of 4 x 16 moving-dot frames."""
+    config = dataclasses.replace(debug_agent(), batch_size=4)
     agent = make_agent(config, ActionSpec(True, NUM_ACTIONS))
     params = agent.init(jax.random.PRNGKey(0)).wm_params
     opt_state = agent.wm_opt.init(params)

@@ -122,6 +122,8 @@ class ActorCriticConfig:
     """Mixing rate of the slow critic EMA per update."""
     slow_critic_reg: float = 1.0
     """Weight of the critic's cross-entropy to the slow critic's output."""
+    unroll: int = 1
+    """Imagination steps unrolled per iteration of its scan (speed against compile time)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,6 +174,8 @@ def debug_agent() -> AgentConfig:
     return AgentConfig(
         model=model,
         ac=ActorCriticConfig(horizon=8),
+        # A small model on short runs learns faster with larger steps.
+        optim=OptimConfig(wm_lr=6e-4, actor_lr=3e-4, critic_lr=3e-4),
         batch_size=8,
         seq_len=16,
     )
@@ -215,6 +219,9 @@ class TrainConfig:
     """Save the replay with each checkpoint so that a resumed run continues exactly."""
     video: bool = True
     """Write a GIF of one evaluation episode and an image of open-loop predictions."""
+    compile_cache: str = "~/.cache/twister_jax/xla"
+    """Persistent XLA compilation cache, so that a rerun or a resume does not compile its steps
+    again ('' disables it; JAX_COMPILATION_CACHE_DIR, when set, takes precedence)."""
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
     """The learning agent."""
 
@@ -223,27 +230,37 @@ class TrainConfig:
         return self.env.split(":", 1)[0]
 
 
+def gpu_agent() -> AgentConfig:
+    """The paper's agent with bfloat16 compute (float32 parameters, losses and optimiser states):
+    twice as fast on an H100 as float32, its losses within 2% (+0.01) of float32's (see
+    tests/test_precision.py and experiments/README.md)."""
+    return AgentConfig(model=ModelConfig(compute_dtype="bfloat16"))
+
+
 def atari100k(env: str = "atari:pong") -> TrainConfig:
     """The paper's Atari 100k setting: 100k agent steps, 1 env, 1 update per step, 100 eval
     episodes."""
-    return TrainConfig(env=env, preset="atari100k")
+    return TrainConfig(env=env, preset="atari100k", agent=gpu_agent())
 
 
 def dmc(env: str = "dmc:walker_run") -> TrainConfig:
     """DMC from pixels: 1M frames = 500k agent steps over 4 envs, 2 updates per env step."""
     return TrainConfig(env=env, preset="dmc", steps=500_000, num_envs=4, updates_per_step=0.5,
                        eval_every=50_000, eval_episodes=10, final_eval_episodes=10,
-                       eval_envs=10, checkpoint_every=50_000)
+                       eval_envs=10, checkpoint_every=50_000, agent=gpu_agent())
 
 
 def debug(env: str = "builtin:catch") -> TrainConfig:
-    """A few minutes on a CPU: the debug agent on a short budget (learns builtin:catch)."""
+    """About 2.5 minutes on 2 CPU cores: the debug agent, 1 update per agent step on batches of
+    4 x 8 (on a CPU more updates beat bigger batches; catch episodes last 3 steps), 1,200 steps.
+    On builtin:catch the greedy return goes from the random policy's -0.5 to about +1."""
     dmc_like = env.startswith("dmc:")
-    return TrainConfig(env=env, preset="debug", steps=4_000, num_envs=4 if dmc_like else 1,
-                       updates_per_step=0.25, prefill=256, replay_capacity=100_000,
-                       eval_every=1_000, eval_episodes=16, final_eval_episodes=64,
-                       eval_envs=16, checkpoint_every=1_000, log_every=25,
-                       agent=debug_agent())
+    return TrainConfig(env=env, preset="debug", steps=1_200, num_envs=4 if dmc_like else 1,
+                       updates_per_step=0.25 if dmc_like else 1.0, prefill=256,
+                       replay_capacity=100_000,
+                       eval_every=300, eval_episodes=16, final_eval_episodes=64,
+                       eval_envs=16, checkpoint_every=600, log_every=25,
+                       agent=dataclasses.replace(debug_agent(), batch_size=4, seq_len=8))
 
 
 PRESETS = {"atari100k": atari100k, "dmc": dmc, "debug": debug}

@@ -1,18 +1,18 @@
 """Catch: a small pixel task, pure NumPy, that a tiny agent learns in minutes on a CPU.
 
-A ball starts in a uniformly random column of the top row of an 8x8 grid and falls one row per
+A ball starts in a uniformly random column of the top row of a 4x4 grid and falls one row per
 step; a one-cell paddle starts in a uniformly random column of the bottom row and moves left,
 stays or moves right (actions 0, 1, 2; moves into a wall leave it in place). When the ball
-reaches the bottom row, after 7 steps, the episode ends in a terminal state with reward +1 if the
+reaches the bottom row, after 3 steps, the episode ends in a terminal state with reward +1 if the
 paddle is under the ball and -1 otherwise; every other reward is 0. The paddle can always reach
-the ball in time (it is at most 7 columns away), so the optimal return is +1.
+the ball in time (it is at most 3 columns away), so the optimal return is +1.
 
-Each grid cell is drawn as an 8x8-pixel block of a 64x64x3 uint8 image: black background, a red
-ball and a blue paddle.
+Each grid cell is drawn as a 16x16-pixel block of a 64x64x3 uint8 image: black background, a red
+ball and a blue paddle. (Cells this large are what the debug world model learns to reconstruct
+within a few hundred updates; the ball of an 8x8 grid, an 8x8-pixel block, it does not.)
 
-Expected return of the uniform random policy: -0.749 (P(catch) = 0.1257), measured over 200,000
-episodes (standard error 0.0015). The exact value is -0.75: the paddle's clipped random walk keeps
-its column uniform, so it ends under the ball with probability 1/8.
+The uniform random policy's expected return is exactly -0.5: the paddle's clipped random walk
+keeps its column uniform, so it ends under the ball with probability 1/4. So does staying put.
 """
 
 from __future__ import annotations
@@ -21,13 +21,13 @@ import numpy as np
 
 from twister_jax.envs.base import OBS_SHAPE, ActionSpec, LoopVecEnv, StepResult, sub_seeds
 
-ROWS = 8
-COLS = 8
+ROWS = 4
+COLS = 4
 CELL = OBS_SHAPE[0] // ROWS  # pixels per grid cell
 BALL_COLOUR = (255, 64, 64)
 PADDLE_COLOUR = (64, 128, 255)
 MOVES = (-1, 0, 1)  # action -> paddle displacement
-RANDOM_POLICY_RETURN = -0.75  # exact; see the module docstring
+RANDOM_POLICY_RETURN = -0.5  # exact; see the module docstring
 
 
 def render(ball_row: int, ball_col: int, paddle_col: int) -> np.ndarray:

@@ -1,0 +1,54 @@
+"""bfloat16 compute (float32 parameters and losses) against float32 on the same batches."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import optax
+from synthetic import NUM_ACTIONS, moving_dot_batch
+
+from twister_jax.agent import make_agent
+from twister_jax.config import debug_agent
+from twister_jax.envs.base import ActionSpec
+from twister_jax.world_model import world_model_loss
+
+# The stated tolerance, over a sequence of updates on the same batches, keys and initial
+# parameters: every world-model loss term within 2% of float32 plus 0.01 nats (the floor matters
+# only for the small terms, such as the continue loss once it falls below 0.5).
+RTOL, ATOL = 0.02, 0.01
+TERMS = ("wm/loss", "wm/reconstruction", "wm/reward", "wm/continue", "wm/kl", "wm/cpc")
+
+
+def loss_curve(dtype: str, steps: int = 10) -> dict[str, np.ndarray]:
+    config = debug_agent()
+    config = dataclasses.replace(config, batch_size=4, model=dataclasses.replace(
+        config.model, compute_dtype=dtype))
+    agent = make_agent(config, ActionSpec(True, NUM_ACTIONS))
+    params = agent.init(jax.random.PRNGKey(0)).wm_params
+    opt_state = agent.wm_opt.init(params)
+
+    @jax.jit
+    def step(params, opt_state, batch, key):
+        grad_fn = jax.value_and_grad(world_model_loss, has_aux=True)
+        (_, (metrics, _)), grads = grad_fn(params, batch, key, agent.networks, config, True)
+        updates, opt_state = agent.wm_opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    rng = np.random.default_rng(0)
+    curve = {k: [] for k in TERMS}
+    for i in range(steps):
+        batch = moving_dot_batch(rng, config.batch_size, config.seq_len)
+        params, opt_state, metrics = step(params, opt_state, batch, jax.random.PRNGKey(i))
+        assert jax.tree_util.tree_leaves(params)[0].dtype == np.float32
+        for k in TERMS:
+            curve[k].append(float(metrics[k]))
+    return {k: np.asarray(v) for k, v in curve.items()}
+
+
+def test_bfloat16_losses_track_float32():
+    f32, bf16 = loss_curve("float32"), loss_curve("bfloat16")
+    far = {k: (f32[k], bf16[k]) for k in TERMS
+           if not np.all(np.abs(bf16[k] - f32[k]) <= RTOL * np.abs(f32[k]) + ATOL)}
+    assert not far, far
