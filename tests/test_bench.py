@@ -1,0 +1,50 @@
+"""Smoke test of experiments/bench.py: it runs end to end and writes the JSON it promises.
+
+Speeds are not asserted (they depend on the machine); only that each measured number is there
+and positive. `--quick` takes a few steps of everything and skips DMC.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+NUMBERS = ("train_step_ms", "wm_step_ms", "ac_step_ms", "compile_s", "agent_steps_per_s",
+           "projected_100k_min", "train_step_flops", "train_step_tflops",
+           "train_step_flops_jaxpr")
+STRINGS = ("device", "backend", "jax_version", "preset", "command", "date")
+
+
+def test_bench_quick_writes_its_json(tmp_path):
+    out = tmp_path / "b.json"
+    # LLVM -O1 compiles the debug steps about a quarter faster than -O2 for slightly slower steps.
+    xla_flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
+    env = dict(os.environ, MUJOCO_GL="egl", XLA_FLAGS=xla_flags,
+               PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT / "src"),
+                                                        os.environ.get("PYTHONPATH")])))
+    proc = subprocess.run(
+        [sys.executable, "experiments/bench.py", "--preset", "debug", "--quick", "--out",
+         str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    result = json.loads(out.read_text())
+
+    for key in STRINGS:
+        assert isinstance(result[key], str) and result[key], key
+    assert result["preset"] == "debug"
+    assert (result["B"], result["T"]) == (8, 16)
+    assert "commit" in result and "dirty" in result
+    for key in NUMBERS:
+        assert isinstance(result[key], (int, float)) and result[key] > 0, (key, result[key])
+    assert set(result["policy_step_ms"]) == {"1", "16"}
+    assert all(ms > 0 for ms in result["policy_step_ms"].values())
+    assert result["env_steps_per_s"]["atari:pong"] > 0
+    assert result["env_steps_per_s"]["dmc:walker_run"] is None  # --quick skips DMC
+    assert "skipped" in result["env_errors"]["dmc:walker_run"]
+    peak = result["peak_memory_gb"]
+    assert peak is None if result["backend"] == "cpu" else peak > 0
+    assert result["projection_100k"]["assumptions"]["episode_agent_steps"] > 0
