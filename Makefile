@@ -32,8 +32,9 @@ system-deps:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(APT_PACKAGES) >/dev/null; \
 	else echo "warning: libEGL not found; install $(APT_PACKAGES) for dmc:* environments" >&2; fi
 
+# Two workers: most tests are bound by XLA compilation, which is single-threaded.
 test: $(STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests -n 2 --dist load
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests experiments

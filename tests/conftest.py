@@ -25,6 +25,15 @@ def random_batch(rng: np.random.Generator, B: int, T: int, num_actions: int,
     )
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: a test of a minute or more, scheduled first")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first, so that with several workers none of them starts last."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture
 def key():
     return jax.random.PRNGKey(0)

@@ -12,6 +12,8 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 NUMBERS = ("train_step_ms", "wm_step_ms", "ac_step_ms", "compile_s", "agent_steps_per_s",
@@ -20,6 +22,7 @@ NUMBERS = ("train_step_ms", "wm_step_ms", "ac_step_ms", "compile_s", "agent_step
 STRINGS = ("device", "backend", "jax_version", "preset", "command", "date")
 
 
+@pytest.mark.slow
 def test_bench_quick_writes_its_json(tmp_path):
     out = tmp_path / "b.json"
     # LLVM -O1 compiles the debug steps about a quarter faster than -O2 for slightly slower steps.

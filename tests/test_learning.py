@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 from synthetic import NUM_ACTIONS, moving_dot_batch, moving_dot_latents
 
 from twister_jax import losses
@@ -18,9 +19,10 @@ from twister_jax.networks import WorldModel
 from twister_jax.world_model import shift_right, world_model_loss
 
 
+@pytest.mark.slow
 def test_world_model_loss_halves_on_a_fixed_batch():
-    """200 debug-size updates on one batch of 4 x 16 moving-dot frames."""
-    config = dataclasses.replace(debug_agent(), batch_size=4)
+    """200 debug-size updates on one batch of 4 x 8 moving-dot frames (the debug preset's)."""
+    config = dataclasses.replace(debug_agent(), batch_size=4, seq_len=8)
     agent = make_agent(config, ActionSpec(True, NUM_ACTIONS))
     params = agent.init(jax.random.PRNGKey(0)).wm_params
     opt_state = agent.wm_opt.init(params)

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_batch
 
 from twister_jax.agent import make_agent
 from twister_jax.config import AgentConfig, debug_agent
@@ -76,3 +79,22 @@ def test_paper_parameter_counts():
     assert 18e6 < cpc < 20e6, cpc
     assert count(state.actor_params) == 1_053_702
     assert count(state.critic_params) == 1_181_439
+
+
+@pytest.mark.slow
+def test_paper_train_step_runs_on_cpu():
+    """The paper's agent, whole, on a 2 x 16 batch: it compiles, runs and moves every network."""
+    config = dataclasses.replace(AgentConfig(), batch_size=2, seq_len=16)
+    agent = make_agent(config, ActionSpec(True, 6))
+    state = agent.init(jax.random.PRNGKey(0))
+    before = jax.tree_util.tree_map(np.asarray, (state.wm_params, state.actor_params,
+                                                 state.critic_params))
+    batch = random_batch(np.random.default_rng(0), 2, 16, 6)
+    state, metrics = agent.train_step(state, batch, jax.random.PRNGKey(1))
+    assert int(state.step) == 1
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    after = (state.wm_params, state.actor_params, state.critic_params)
+    for old, new in zip(before, after, strict=True):
+        moved = jax.tree_util.tree_map(lambda a, b: float(np.abs(np.asarray(b) - a).max()),
+                                       old, new)
+        assert max(jax.tree_util.tree_leaves(moved)) > 0

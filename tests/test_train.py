@@ -56,7 +56,9 @@ def tiny_args(**overrides) -> list[str]:
 
 
 def cache_dir(tmp_path_factory) -> Path:
-    return tmp_path_factory.getbasetemp() / "jax-cache"
+    """The session's compilation cache, shared by the workers of a parallel run (pytest -n)."""
+    base = tmp_path_factory.getbasetemp()
+    return (base.parent if "PYTEST_XDIST_WORKER" in os.environ else base) / "jax-cache"
 
 
 @contextlib.contextmanager
@@ -148,6 +150,7 @@ def trained(tmp_path_factory) -> Path:
 LEARNED_RETURN = 0.5
 
 
+@pytest.mark.slow
 def test_debug_preset_learns_catch(tmp_path):
     """`make train` on a CPU: the debug preset from scratch, as is."""
     start = time.monotonic()
@@ -180,6 +183,7 @@ def test_tiny_run_writes_its_logs(trained):
         assert ckpt.all_steps() == [26, 52]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env, extra", [
     ("atari:pong", []),
     # One DMC episode is 500 agent steps at ~25 ms a rendered frame here: one episode, one env.
@@ -226,6 +230,7 @@ def writing(ckpt_dir: Path) -> bool:
     return ckpt_dir.exists() and any(p.name.endswith(TMP_SUFFIX) for p in ckpt_dir.iterdir())
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill(tmp_path, jax_compilation_cache):
     """Killed after its first checkpoint (mid-write of the next one when the poll catches it),
     the same command resumes from the last complete checkpoint and finishes the budget."""

@@ -232,7 +232,7 @@ class TrainConfig:
 
 def gpu_agent() -> AgentConfig:
     """The paper's agent with bfloat16 compute (float32 parameters, losses and optimiser states):
-    twice as fast on an H100 as float32, its losses within 2% (+0.01) of float32's (see
+    twice as fast on an H100 as float32, its losses within 2% (+0.03 nats) of float32's (see
     tests/test_precision.py and experiments/README.md)."""
     return AgentConfig(model=ModelConfig(compute_dtype="bfloat16"))
 
