@@ -9,8 +9,9 @@ Measured (medians after warm-up; compilation is timed apart, as `compile_s`):
   wm_step_ms        its world-model part alone: loss, gradient and Adam update
   ac_step_ms        its behaviour part alone: imagination from a fixed posterior, actor-critic
                     loss, gradients and updates
-  wm_forward_ms     the world-model loss alone, forward only (for the per-part table)
-  imagine_forward_ms  imagination alone, forward only
+  wm_forward_ms     the world-model loss alone, forward only (for the per-part table; not
+                    with --quick)
+  imagine_forward_ms  imagination alone, forward only (not with --quick)
   compile_cached_s  the train step's compilation again from the persistent compilation cache
   policy_step_ms    `Agent.policy_step` for 1 and 16 envs, action fetched to the host
   env_steps_per_s   atari:pong (1 env) and dmc:walker_run (4 envs), random actions
@@ -51,10 +52,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-import optax  # noqa: E402
 
 from twister_jax import config as configs  # noqa: E402
-from twister_jax.actor_critic import actor_critic_loss  # noqa: E402
 from twister_jax.agent import Agent, TrainState, make_agent  # noqa: E402
 from twister_jax.config import AgentConfig  # noqa: E402
 from twister_jax.envs import make_env  # noqa: E402
@@ -141,44 +140,21 @@ def synthetic_batch(rng: np.random.Generator, B: int, T: int, num_actions: int) 
 
 def make_wm_step(agent: Agent) -> Callable:
     """(state, batch, key) -> (state, (metrics, posterior)): the world-model update alone."""
-    cfg, nets = agent.config, agent.networks
 
     def wm_step(state: TrainState, batch: Batch, key: jax.Array):
         key_wm, _ = jax.random.split(key)  # as in `Agent.update`
-        grad_fn = jax.value_and_grad(world_model_loss, has_aux=True)
-        (_, (metrics, posterior)), grads = grad_fn(state.wm_params, batch, key_wm, nets, cfg,
-                                                   agent.discrete)
-        updates, opt_state = agent.wm_opt.update(grads, state.wm_opt_state, state.wm_params)
-        params = optax.apply_updates(state.wm_params, updates)
-        return state.replace(wm_params=params, wm_opt_state=opt_state), (metrics, posterior)
+        state, metrics, posterior = agent.world_model_update(state, batch, key_wm)
+        return state, (metrics, posterior)
 
     return jax.jit(wm_step, donate_argnums=0)
 
 
 def make_ac_step(agent: Agent) -> Callable:
     """(state, posterior, key) -> (state, metrics): imagination and the actor-critic update."""
-    cfg, nets = agent.config, agent.networks
 
     def ac_step(state: TrainState, posterior: Posterior, key: jax.Array):
         _, key_imag = jax.random.split(key)  # as in `Agent.update`
-        traj = imagine(state.wm_params, state.actor_params, posterior, key_imag, nets,
-                       cfg.ac.horizon, agent.discrete, cfg.ac.unroll)
-        grad_fn = jax.value_and_grad(actor_critic_loss, argnums=(0, 1), has_aux=True)
-        (_, (metrics, scale)), (actor_grads, critic_grads) = grad_fn(
-            state.actor_params, state.critic_params, state.slow_critic_params,
-            state.return_scale, traj, nets, cfg.ac, agent.discrete)
-        updates, actor_opt_state = agent.actor_opt.update(
-            actor_grads, state.actor_opt_state, state.actor_params)
-        actor_params = optax.apply_updates(state.actor_params, updates)
-        updates, critic_opt_state = agent.critic_opt.update(
-            critic_grads, state.critic_opt_state, state.critic_params)
-        critic_params = optax.apply_updates(state.critic_params, updates)
-        rate = cfg.ac.slow_critic_rate
-        slow = jax.tree_util.tree_map(lambda s, c: s + rate * (c - s),
-                                      state.slow_critic_params, critic_params)
-        return state.replace(actor_params=actor_params, critic_params=critic_params,
-                             slow_critic_params=slow, actor_opt_state=actor_opt_state,
-                             critic_opt_state=critic_opt_state, return_scale=scale), metrics
+        return agent.behaviour_update(state, posterior, key_imag)
 
     return jax.jit(ac_step, donate_argnums=0)
 
@@ -317,12 +293,13 @@ def bench_learning(agent: Agent, args, rng: np.random.Generator) -> dict[str, An
         "train_step": (agent.train_step, (state, batch, keys[0])),
         "wm_step": (wm_step, (state, batch, keys[0])),
         "ac_step": (ac_step, (state, posterior, keys[0])),
-        "wm_forward": (forward["wm_forward"], (state, batch, keys[0])),
-        "imagine_forward": (forward["imagine_forward"], (state, posterior, keys[0])),
         **{f"policy_step_{n}": (agent.policy_step, (
             state.wm_params, state.actor_params, agent.initial_policy_state(n), obs,
             np.ones(n, bool), policy_keys[0], False)) for n, obs in policy_obs.items()},
     }
+    if not args.quick:  # the forward-only parts of the per-part table
+        programs["wm_forward"] = (forward["wm_forward"], (state, batch, keys[0]))
+        programs["imagine_forward"] = (forward["imagine_forward"], (state, posterior, keys[0]))
     compiled = compile_all(programs, concurrent=True)
     # The same train step again after the in-memory caches are dropped: what a second run pays
     # with the persistent compilation cache (the cache is always on here, see `main`).
@@ -346,10 +323,13 @@ def bench_learning(agent: Agent, args, rng: np.random.Generator) -> dict[str, An
     state, out["ac_step_ms"] = median_step_ms(
         lambda s, k: ac_step(s, posterior, k), state, keys, args.warmup)
     # Forward passes alone (the state is not donated: the carry passes through unchanged).
-    _, out["wm_forward_ms"] = median_step_ms(
-        lambda s, k: (s, forward["wm_forward"](s, batch, k)), state, keys, args.warmup)
-    _, out["imagine_forward_ms"] = median_step_ms(
-        lambda s, k: (s, forward["imagine_forward"](s, posterior, k)), state, keys, args.warmup)
+    out["wm_forward_ms"] = out["imagine_forward_ms"] = None
+    if not args.quick:
+        _, out["wm_forward_ms"] = median_step_ms(
+            lambda s, k: (s, forward["wm_forward"](s, batch, k)), state, keys, args.warmup)
+        _, out["imagine_forward_ms"] = median_step_ms(
+            lambda s, k: (s, forward["imagine_forward"](s, posterior, k)), state, keys,
+            args.warmup)
     out["policy_step_ms"] = {str(n): bench_policy(agent, state, obs, policy_keys, args.warmup)
                              for n, obs in policy_obs.items()}
     for name in parts:  # FLOPs / ms / 1e9 = TFLOP/s

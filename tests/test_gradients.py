@@ -48,8 +48,13 @@ def wm_grads(agent, state, batch):
 @pytest.mark.parametrize("discrete", [True, False])
 def test_actor_loss_moves_only_the_actor(discrete):
     agent, state, batch = setup(discrete=discrete)
-    # A critic with a non-zero output layer, so that values and advantages are not all zero.
-    critic = jax.tree_util.tree_map(lambda x: x + 0.05, state.critic_params)
+    # A critic whose zero-initialised output layer is made random, so that values and
+    # advantages are not all zero.
+    leaves, treedef = jax.tree_util.tree_flatten(state.critic_params)
+    noise = jax.random.split(jax.random.PRNGKey(5), len(leaves))
+    critic = jax.tree_util.tree_unflatten(treedef, [
+        0.1 * jax.random.normal(k, x.shape) if not np.any(x) else x
+        for k, x in zip(noise, leaves, strict=True)])
     _, (_, posterior) = world_model_loss(state.wm_params, batch, jax.random.PRNGKey(1),
                                          agent.networks, agent.config, agent.discrete)
 

@@ -83,18 +83,29 @@ class Agent:
 
     def update(self, state: TrainState, batch: Batch, key: jax.Array):
         """One world-model, imagination and actor-critic update (not jitted; see `train_step`)."""
-        cfg, nets = self.config, self.networks
         key_wm, key_imag = jax.random.split(key)
+        state, metrics, posterior = self.world_model_update(state, batch, key_wm)
+        state, ac_metrics = self.behaviour_update(state, posterior, key_imag)
+        return state, {**metrics, **ac_metrics}
+
+    def world_model_update(self, state: TrainState, batch: Batch, key: jax.Array):
+        """The world model's loss, gradient and Adam step: (state, metrics, posterior)."""
         wm_grad_fn = jax.value_and_grad(world_model_loss, has_aux=True)
         (_, (metrics, posterior)), wm_grads = wm_grad_fn(
-            state.wm_params, batch, key_wm, nets, cfg, self.discrete)
+            state.wm_params, batch, key, self.networks, self.config, self.discrete)
         updates, wm_opt_state = self.wm_opt.update(wm_grads, state.wm_opt_state, state.wm_params)
         wm_params = optax.apply_updates(state.wm_params, updates)
+        metrics["grad_norm/wm"] = optax.global_norm(wm_grads)
+        return state.replace(wm_params=wm_params, wm_opt_state=wm_opt_state), metrics, posterior
 
-        traj = imagine(wm_params, state.actor_params, posterior, key_imag, nets, cfg.ac.horizon,
+    def behaviour_update(self, state: TrainState, posterior, key: jax.Array):
+        """Imagination from every posterior state, then the actor and critic steps and the slow
+        critic's EMA: (state, metrics). Counts one update (`state.step`)."""
+        cfg, nets = self.config, self.networks
+        traj = imagine(state.wm_params, state.actor_params, posterior, key, nets, cfg.ac.horizon,
                        self.discrete, cfg.ac.unroll)
         ac_grad_fn = jax.value_and_grad(actor_critic_loss, argnums=(0, 1), has_aux=True)
-        (_, (ac_metrics, scale)), (actor_grads, critic_grads) = ac_grad_fn(
+        (_, (metrics, scale)), (actor_grads, critic_grads) = ac_grad_fn(
             state.actor_params, state.critic_params, state.slow_critic_params,
             state.return_scale, traj, nets, cfg.ac, self.discrete)
         updates, actor_opt_state = self.actor_opt.update(
@@ -106,15 +117,12 @@ class Agent:
         rate = cfg.ac.slow_critic_rate
         slow = jax.tree_util.tree_map(lambda s, c: s + rate * (c - s),
                                       state.slow_critic_params, critic_params)
-
-        metrics.update(ac_metrics)
-        metrics["grad_norm/wm"] = optax.global_norm(wm_grads)
         metrics["grad_norm/actor"] = optax.global_norm(actor_grads)
         metrics["grad_norm/critic"] = optax.global_norm(critic_grads)
-        new_state = TrainState(
-            wm_params=wm_params, actor_params=actor_params, critic_params=critic_params,
-            slow_critic_params=slow, wm_opt_state=wm_opt_state, actor_opt_state=actor_opt_state,
-            critic_opt_state=critic_opt_state, return_scale=scale, step=state.step + 1)
+        new_state = state.replace(
+            actor_params=actor_params, critic_params=critic_params, slow_critic_params=slow,
+            actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
+            return_scale=scale, step=state.step + 1)
         return new_state, metrics
 
     @functools.cached_property
