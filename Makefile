@@ -12,7 +12,7 @@ endif
 TRAIN_ARGS ?= $(if $(HAS_GPU),--env atari:pong,--env builtin:catch --preset debug)
 export MUJOCO_GL ?= egl
 
-.PHONY: install test lint train system-deps clean
+.PHONY: install test test-all lint train system-deps clean
 
 $(STAMP): pyproject.toml
 	@$(MAKE) --no-print-directory system-deps
@@ -32,8 +32,12 @@ system-deps:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(APT_PACKAGES) >/dev/null; \
 	else echo "warning: libEGL not found; install $(APT_PACKAGES) for dmc:* environments" >&2; fi
 
-# Two workers: most tests are bound by XLA compilation, which is single-threaded.
+# Two workers: most tests are bound by XLA compilation, which is single-threaded. `test-all`
+# adds the tests marked `extra` (kept out of `test` for time).
 test: $(STAMP)
+	$(PY) -m pytest tests -n 2 --dist load -m "not extra"
+
+test-all: $(STAMP)
 	$(PY) -m pytest tests -n 2 --dist load
 
 lint: $(STAMP)

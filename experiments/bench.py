@@ -469,7 +469,9 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
 
 
 def git_commit() -> dict[str, Any]:
-    """The checkout's short commit and whether it has uncommitted changes (None outside git)."""
+    """The checkout's short commit and whether it has uncommitted changes. Outside a git
+    checkout (a copy of the tree on another machine) the commit is $BENCH_COMMIT, as given by
+    whoever copied it, and `dirty` is None."""
     git = ["git", "--no-optional-locks", "-C", str(ROOT)]
     try:
         commit = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -477,7 +479,7 @@ def git_commit() -> dict[str, Any]:
         status = subprocess.run([*git, "status", "--porcelain"], capture_output=True,
                                 text=True, check=True, timeout=30).stdout
     except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
+        return {"commit": os.environ.get("BENCH_COMMIT"), "dirty": None}
     return {"commit": commit, "dirty": bool(status.strip())}
 
 

@@ -27,6 +27,7 @@ def random_batch(rng: np.random.Generator, B: int, T: int, num_actions: int,
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: a test of a minute or more, scheduled first")
+    config.addinivalue_line("markers", "extra: left out of `make test`, run by `make test-all`")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
@@ -112,15 +111,3 @@ def test_cpc_targets_are_not_stop_gradient():
         assert norm(g[f"cpc_representations_{k}"]) > 0
         assert norm(g[f"cpc_predictors_{k}"]) > 0
     assert norm(g["encoder"]) > 0 and norm(g["decoder"]) == 0
-
-
-def test_train_step_updates_every_network():
-    agent, state, batch = setup()
-    before = jax.tree_util.tree_map(jnp.copy, state)
-    state, metrics = agent.train_step(state, batch, jax.random.PRNGKey(3))
-    for name in ("wm_params", "actor_params", "critic_params", "slow_critic_params"):
-        delta = jax.tree_util.tree_map(lambda a, b: a - b, getattr(state, name),
-                                       getattr(before, name))
-        assert norm(delta) > 0, name
-    assert int(state.step) == 1
-    assert all(bool(jnp.isfinite(v).all()) for v in metrics.values())

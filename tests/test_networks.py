@@ -83,18 +83,18 @@ def test_paper_parameter_counts():
 
 @pytest.mark.slow
 def test_paper_train_step_runs_on_cpu():
-    """The paper's agent, whole, on a 2 x 16 batch: it compiles, runs and moves every network."""
+    """The paper's agent, whole, on a 2 x 16 batch: it compiles, runs and moves every network
+    (world model, actor, critic and the slow critic)."""
     config = dataclasses.replace(AgentConfig(), batch_size=2, seq_len=16)
     agent = make_agent(config, ActionSpec(True, 6))
     state = agent.init(jax.random.PRNGKey(0))
-    before = jax.tree_util.tree_map(np.asarray, (state.wm_params, state.actor_params,
-                                                 state.critic_params))
+    names = ("wm_params", "actor_params", "critic_params", "slow_critic_params")
+    before = [jax.tree_util.tree_map(np.asarray, getattr(state, name)) for name in names]
     batch = random_batch(np.random.default_rng(0), 2, 16, 6)
     state, metrics = agent.train_step(state, batch, jax.random.PRNGKey(1))
     assert int(state.step) == 1
     assert all(np.isfinite(float(v)) for v in metrics.values())
-    after = (state.wm_params, state.actor_params, state.critic_params)
-    for old, new in zip(before, after, strict=True):
+    for name, old in zip(names, before, strict=True):
         moved = jax.tree_util.tree_map(lambda a, b: float(np.abs(np.asarray(b) - a).max()),
-                                       old, new)
-        assert max(jax.tree_util.tree_leaves(moved)) > 0
+                                       old, getattr(state, name))
+        assert max(jax.tree_util.tree_leaves(moved)) > 0, name

@@ -185,7 +185,9 @@ def test_tiny_run_writes_its_logs(trained):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("env, extra", [
-    ("atari:pong", []),
+    # Not in `make test` (time), in `make test-all`: the catch runs cover the discrete loop and
+    # test_envs.py the ALE protocol; DMC is the only run of continuous actions through the loop.
+    pytest.param("atari:pong", [], marks=pytest.mark.extra),
     # One DMC episode is 500 agent steps at ~25 ms a rendered frame here: one episode, one env.
     ("dmc:walker_run", []),
 ])
