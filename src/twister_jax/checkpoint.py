@@ -318,8 +318,10 @@ _ABSENT = "<absent>"
 
 
 def check_run_config(logdir: str | os.PathLike, config_dict: dict,
-                     keys_that_may_differ: Iterable[str] = ("steps",)) -> bool:
-    """Compares `config_dict` with `<logdir>/config.json`, then writes it there (atomically).
+                     keys_that_may_differ: Iterable[str] = ("steps",), write: bool = True
+                     ) -> bool:
+    """Compares `config_dict` with `<logdir>/config.json`, then (unless `write` is False: see
+    `write_run_config`) writes it there.
 
     Keys compare by dotted path ('agent.optim.wm_lr'); an entry of `keys_that_may_differ`
     matches the full path, everything below it, or the last name of a path. Returns True when a
@@ -343,9 +345,15 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
                 raise RunMismatch(
                     f"{path} was written by a different run: '{key}' is {before!r} there and "
                     f"{now!r} now (allowed to differ: {', '.join(keys_that_may_differ)})")
-    os.makedirs(logdir, exist_ok=True)
-    _write_json_atomic(path, new)
+    if write:
+        write_run_config(logdir, config_dict)
     return existed
+
+
+def write_run_config(logdir: str | os.PathLike, config_dict: dict) -> None:
+    """Writes `config_dict` to `<logdir>/config.json`, atomically."""
+    os.makedirs(logdir, exist_ok=True)
+    _write_json_atomic(os.path.join(os.fspath(logdir), CONFIG_FILE), _canonical(config_dict))
 
 
 def _write_json_atomic(path: str, obj: Any) -> None:

@@ -15,7 +15,6 @@ import io
 import json
 import math
 import os
-import pathlib
 import sys
 import time
 from typing import Any
@@ -29,13 +28,13 @@ import tyro
 from twister_jax import config as configs
 from twister_jax.agent import Agent, TrainState, make_agent
 from twister_jax.checkpoint import (
-    CONFIG_FILE,
     Checkpointer,
     CheckpointMismatch,
     RunMismatch,
     check_run_config,
     numpy_rng_state,
     set_numpy_rng_state,
+    write_run_config,
 )
 from twister_jax.config import TrainConfig
 from twister_jax.envs import ENV_FAMILIES, make_env
@@ -152,15 +151,6 @@ def config_to_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
-def put_back(path: pathlib.Path, old: tuple[bytes, os.stat_result] | None) -> None:
-    """Undoes a write of `path`: its old (bytes, stat) back, mtime included; None removes it."""
-    if old is None:
-        path.unlink()
-        return
-    path.write_bytes(old[0])
-    os.utime(path, ns=(old[1].st_atime_ns, old[1].st_mtime_ns))
-
-
 def use_compile_cache(path: str) -> None:
     """Turns on JAX's persistent compilation cache at `path`, unless one is already set."""
     if path and not jax.config.jax_compilation_cache_dir:
@@ -177,10 +167,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     except ValueError as e:
         raise UsageError(str(e)) from None
     os.makedirs(logdir, exist_ok=True)
-    config_path = pathlib.Path(logdir, CONFIG_FILE)
-    old_config = (config_path.read_bytes(), config_path.stat()) if config_path.exists() else None
-    try:
-        check_run_config(logdir, config_to_dict(dataclasses.replace(cfg, logdir=logdir)),
+    run_config = config_to_dict(dataclasses.replace(cfg, logdir=logdir))
+    try:  # config.json is written only once the checkpoint too is known to fit
+        check_run_config(logdir, run_config, write=False,
                          keys_that_may_differ=("steps", "logdir", "compile_cache"))
     except RunMismatch as e:
         raise UsageError(f"{logdir} belongs to a different run: {e}") from None
@@ -200,13 +189,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         try:
             state, meta = ckpt.restore(state)
         except CheckpointMismatch as e:
-            put_back(config_path, old_config)  # a refused run leaves the logdir as it was
             raise UsageError(f"the checkpoint in {logdir} is from another config: {e}") from None
         counters.update(meta["counters"])
         set_numpy_rng_state(host_rng, meta["host_rng"])
         if cfg.save_replay and not ckpt.restore_replay(replay):
             print(f"note: no replay saved in {logdir}; refilling from scratch", file=sys.stderr)
         print(f"resuming {logdir} at agent step {counters['agent_steps']}", file=sys.stderr)
+    write_run_config(logdir, run_config)
 
     logger = Logger(logdir)
     metrics_buf = MetricBuffer()
