@@ -1,0 +1,263 @@
+"""Where the time of one train step goes on the device: a kernel-level profile, as one JSON file.
+
+    python experiments/profile_step.py --dtype bfloat16 --out /tmp/profile.json
+    python experiments/profile_step.py --preset debug --steps 2     # a CPU smoke run
+
+The paper agent's jitted `Agent.train_step` runs on a synthetic batch (as in `bench.py`): first
+`--timed` steps without the profiler (their median is `step_ms`), then `--steps` steps under
+`jax.profiler.trace`. Every device event of the traced steps that names an HLO instruction is
+kept, and each instruction is mapped to the JAX name stack of its metadata (`op_name` in the
+compiled HLO), so that a kernel is attributed to the module and the differentiation pass that
+made it. The JSON has, per traced step: the wall time, the device's busy time (the union of its
+kernel intervals) and the number of kernels; and the kernel time summed by scope (`by_scope`,
+the first components of the name stack), by coarse part (`by_part`, see `PARTS`), by kernel
+kind (`by_kind`: matmul, convolution, copy, other) and the `--top` costliest instructions.
+Impure (timers, profiler files): nothing here is meant to run under jit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import datetime
+import glob
+import json
+import pathlib
+import re
+import statistics
+import sys
+import tempfile
+import time
+from typing import Any
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import bench  # noqa: E402  (also puts src/ on the path when not installed)
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from twister_jax.agent import make_agent  # noqa: E402
+from twister_jax.envs.base import ActionSpec  # noqa: E402
+
+# Coarse parts of the train step, by the first matching substring of an instruction's name
+# stack (in this order). `imagination` is the rollout's scan; its actor, prior and TSSM calls
+# are matched by it before their modules are.
+PARTS = (
+    ("imagination", ("while/body/closed_call",)),
+    ("augmentation", ("random_resized_crop",)),
+    ("encoder", ("encoder", "WorldModel.encode")),
+    ("decoder", ("decoder", "WorldModel.decode")),
+    ("tssm", ("tssm", "WorldModel.observe")),
+    ("cpc", ("cpc_", "WorldModel.cpc", "ac_cpc_loss", "infonce")),
+    ("wm heads", ("reward_head", "continue_head", "dynamics", "WorldModel.prior")),
+    ("actor", ("Actor",)),
+    ("critic", ("Critic",)),
+    ("returns", ("lambda_returns",)),
+    ("random", ("_gumbel", "_uniform", "threefry", "categorical")),
+)
+SKIP_LINES = ("XLA Modules", "XLA Ops", "Steps", "Framework", "Source", "XLA TraceMe")
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=("paper", "debug"), default="paper")
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    p.add_argument("--unroll", type=int, default=1,
+                   help="ActorCriticConfig.unroll: imagination steps per scan iteration")
+    p.add_argument("--timed", type=int, default=30, help="untraced steps timed for step_ms")
+    p.add_argument("--steps", type=int, default=5, help="steps under the profiler")
+    p.add_argument("--top", type=int, default=40, help="instructions listed by kernel time")
+    p.add_argument("--depth", type=int, default=3, help="name-stack components of a scope")
+    p.add_argument("--out", default=None, help="JSON path (default: print only)")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    if min(args.timed, args.steps, args.top, args.depth) < 1:
+        p.error("--timed, --steps, --top and --depth must be at least 1")
+    return args
+
+
+def hlo_op_names(hlo_text: str) -> dict[str, str]:
+    """Instruction name -> the `op_name` of its metadata, from compiled HLO text."""
+    pattern = re.compile(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?op_name="([^"]*)"', re.M)
+    return {name: op for name, op in pattern.findall(hlo_text)}
+
+
+def scope(op_name: str, depth: int) -> str:
+    """The first `depth` components of a name stack, without the outer `jit(...)`."""
+    parts = [p for p in op_name.split("/") if p]
+    if parts and parts[0].startswith("jit("):
+        parts = parts[1:]
+    return "/".join(parts[:depth]) or "(unnamed)"
+
+
+def part(op_name: str) -> str:
+    for name, keys in PARTS:
+        if any(k in op_name for k in keys):
+            return name
+    return "other"
+
+
+def direction(op_name: str) -> str:
+    return "backward" if "transpose(" in op_name else "forward"
+
+
+def kind(kernel: str) -> str:
+    k = kernel.lower()
+    if any(s in k for s in ("gemm", "xmma", "cutlass", "matmul", "dot")):
+        return "matmul"
+    if any(s in k for s in ("conv", "cudnn", "implicit", "dgrad", "wgrad", "fprop")):
+        return "convolution"
+    if any(s in k for s in ("memcpy", "memset", "copy")):
+        return "copy"
+    return "other"
+
+
+def device_events(xspace_path: str, module_substring: str) -> list[dict[str, Any]]:
+    """Events of the device planes (the host's XLA threads on a CPU) that name an HLO
+    instruction of a module whose name contains `module_substring`."""
+    from jax.profiler import ProfileData
+
+    data = ProfileData.from_file(xspace_path)
+    planes = [p for p in data.planes if p.name.startswith("/device:")]
+    if not planes:
+        planes = [p for p in data.planes if p.name.startswith("/host:CPU")]
+    events = []
+    for plane in planes:
+        for line in plane.lines:
+            if line.name.startswith(SKIP_LINES):
+                continue
+            for ev in line.events:
+                stats = dict(ev.stats)
+                op, module = stats.get("hlo_op"), str(stats.get("hlo_module", ""))
+                if not op or module_substring not in module:
+                    continue
+                events.append({"kernel": ev.name, "op": str(op), "start_ns": ev.start_ns,
+                               "duration_ns": ev.duration_ns, "line": line.name,
+                               "plane": plane.name})
+    return events
+
+
+def busy_ns(events: list[dict[str, Any]]) -> float:
+    """Length of the union of the events' intervals."""
+    total, end = 0.0, -float("inf")
+    for ev in sorted(events, key=lambda e: e["start_ns"]):
+        start, stop = ev["start_ns"], ev["start_ns"] + ev["duration_ns"]
+        if stop <= end:
+            continue
+        total += stop - max(start, end)
+        end = stop
+    return total
+
+
+def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, depth: int,
+              top: int) -> dict[str, Any]:
+    """Kernel milliseconds per step, grouped several ways."""
+    def per_step_ms(ns: float) -> float:
+        return ns / steps / 1e6
+
+    groups: dict[str, collections.Counter] = {
+        "by_scope": collections.Counter(), "by_part": collections.Counter(),
+        "by_kind": collections.Counter(), "by_direction": collections.Counter()}
+    ops: collections.Counter = collections.Counter()
+    counts: collections.Counter = collections.Counter()
+    kernels: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    for ev in events:
+        op_name = names.get(ev["op"], "")
+        d = ev["duration_ns"]
+        groups["by_scope"][f"{direction(op_name)}: {scope(op_name, depth)}"] += d
+        groups["by_part"][f"{part(op_name)} ({direction(op_name)})"] += d
+        groups["by_kind"][kind(ev["kernel"])] += d
+        groups["by_direction"][direction(op_name)] += d
+        ops[ev["op"]] += d
+        counts[ev["op"]] += 1
+        kernels[ev["op"]][ev["kernel"]] += 1
+    out: dict[str, Any] = {
+        name: {k: round(per_step_ms(v), 4) for k, v in counter.most_common()}
+        for name, counter in groups.items()}
+    out["top_ops"] = [
+        {"op": op, "ms_per_step": round(per_step_ms(ns), 4),
+         "launches_per_step": counts[op] / steps, "op_name": names.get(op, ""),
+         "kernel": kernels[op].most_common(1)[0][0][:160]}
+        for op, ns in ops.most_common(top)]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    device = jax.devices()[0]
+    print(f"device: {device.device_kind} ({jax.default_backend()})", flush=True)
+    agent_cfg = bench.agent_config(args.preset, args.dtype, args.unroll)
+    agent = make_agent(agent_cfg, ActionSpec(discrete=True, dim=bench.PONG_ACTIONS))
+    rng = np.random.default_rng(args.seed)
+    state = agent.init(jax.random.PRNGKey(args.seed))
+    batch = jax.device_put(bench.synthetic_batch(rng, agent_cfg.batch_size, agent_cfg.seq_len,
+                                                 agent.action_spec.dim))
+    keys = bench.step_keys(args.seed + 1, 3 + args.timed + args.steps)
+    start = time.perf_counter()
+    compiled = agent.train_step.lower(state, batch, keys[0]).compile()
+    compile_s = time.perf_counter() - start
+    names = hlo_op_names(compiled.as_text())
+    print(f"compiled in {compile_s:.1f} s; {len(names)} named instructions", flush=True)
+
+    step = lambda s, k: agent.train_step(s, batch, k)
+    state, step_ms = bench.median_step_ms(step, state, keys[:3 + args.timed], 3)
+    print(f"train step: {step_ms:.2f} ms (median of {args.timed})", flush=True)
+
+    trace_dir = tempfile.mkdtemp(prefix="profile-step-")
+    walls = []
+    with jax.profiler.trace(trace_dir):
+        for k in keys[3 + args.timed:]:
+            t0 = time.perf_counter()
+            state, metrics = step(state, k)
+            jax.block_until_ready((state, metrics))
+            walls.append(1e3 * (time.perf_counter() - t0))
+    paths = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
+    if not paths:
+        raise SystemExit(f"no .xplane.pb under {trace_dir}")
+    events = device_events(paths[0], "update")
+    if not events:
+        raise SystemExit("the trace has no device events of the train step's module")
+    kernel_ns = sum(e["duration_ns"] for e in events)
+    result: dict[str, Any] = {
+        "device": device.device_kind,
+        "backend": jax.default_backend(),
+        "jax_version": jax.__version__,
+        "preset": args.preset,
+        "dtype": args.dtype,
+        "unroll": args.unroll,
+        "B": agent_cfg.batch_size,
+        "T": agent_cfg.seq_len,
+        "command": " ".join(sys.argv),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        **bench.git_commit(),
+        "compile_s": compile_s,
+        "step_ms": step_ms,
+        "traced_steps": args.steps,
+        "traced_wall_ms": statistics.median(walls),
+        "kernel_ms_per_step": kernel_ns / args.steps / 1e6,
+        "busy_ms_per_step": busy_ns(events) / args.steps / 1e6,
+        "kernels_per_step": len(events) / args.steps,
+        "lines": sorted({f"{e['plane']} {e['line']}" for e in events}),
+        **summarise(events, names, args.steps, args.depth, args.top),
+    }
+    result["idle_fraction"] = 1.0 - result["busy_ms_per_step"] / result["traced_wall_ms"]
+    print(f"traced step {result['traced_wall_ms']:.2f} ms: device busy "
+          f"{result['busy_ms_per_step']:.2f} ms, {result['kernels_per_step']:.0f} kernels")
+    for title in ("by_part", "by_kind", "by_direction"):
+        print(f"{title}:")
+        for name, ms in list(result[title].items())[:16]:
+            print(f"  {ms:9.3f} ms  {name}")
+    print("top instructions:")
+    for op in result["top_ops"][:15]:
+        print(f"  {op['ms_per_step']:9.3f} ms  x{op['launches_per_step']:<5g} {op['op']:<24} "
+              f"{op['op_name'][:90]}")
+    if args.out:
+        out = pathlib.Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
