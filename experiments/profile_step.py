@@ -69,6 +69,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--top", type=int, default=40, help="instructions listed by kernel time")
     p.add_argument("--depth", type=int, default=3, help="name-stack components of a scope")
     p.add_argument("--out", default=None, help="JSON path (default: print only)")
+    p.add_argument("--compile-only", action="store_true",
+                   help="compile and exit: fills the persistent compilation cache (set "
+                        "JAX_COMPILATION_CACHE_DIR) so that several variants can be compiled "
+                        "at once and then timed one after the other")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     if min(args.timed, args.steps, args.top, args.depth) < 1:
@@ -102,11 +106,13 @@ def direction(op_name: str) -> str:
 
 
 def kind(kernel: str) -> str:
+    """The kind of a kernel, by its name; cuDNN's convolutions are implicit GEMMs, so their
+    markers are looked for first."""
     k = kernel.lower()
-    if any(s in k for s in ("gemm", "xmma", "cutlass", "matmul", "dot")):
-        return "matmul"
     if any(s in k for s in ("conv", "cudnn", "implicit", "dgrad", "wgrad", "fprop")):
         return "convolution"
+    if any(s in k for s in ("gemm", "xmma", "cutlass", "matmul", "dot")):
+        return "matmul"
     if any(s in k for s in ("memcpy", "memset", "copy")):
         return "copy"
     return "other"
@@ -198,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     compile_s = time.perf_counter() - start
     names = hlo_op_names(compiled.as_text())
     print(f"compiled in {compile_s:.1f} s; {len(names)} named instructions", flush=True)
+    if args.compile_only:
+        return 0
 
     step = lambda s, k: agent.train_step(s, batch, k)
     state, step_ms = bench.median_step_ms(step, state, keys[:3 + args.timed], 3)
@@ -230,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": " ".join(sys.argv),
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         **bench.git_commit(),
-        "compile_s": compile_s,
+        "compile_s": compile_s,  # from the persistent cache when it was filled before
         "step_ms": step_ms,
         "traced_steps": args.steps,
         "traced_wall_ms": statistics.median(walls),

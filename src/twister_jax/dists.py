@@ -13,10 +13,18 @@ import jax.numpy as jnp
 def sample_onehot(key: jax.Array, logits: jnp.ndarray) -> jnp.ndarray:
     """One-hot sample over the last axis with straight-through gradients.
 
-    The forward value is the one-hot sample; the gradient is that of softmax(logits).
+    The forward value is the one-hot sample; the gradient is that of softmax(logits). Draws the
+    same sample as `jax.random.categorical(key, logits)`.
     """
-    probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
-    index = jax.random.categorical(key, logits.astype(jnp.float32), axis=-1)
+    return onehot_from_gumbel(logits, jax.random.gumbel(key, logits.shape, jnp.float32))
+
+
+def onehot_from_gumbel(logits: jnp.ndarray, gumbel: jnp.ndarray) -> jnp.ndarray:
+    """`sample_onehot` with its noise given: the one-hot of argmax(logits + gumbel), where
+    gumbel [..., C] holds standard Gumbel draws (the Gumbel-max trick), straight-through."""
+    logits = logits.astype(jnp.float32)
+    probs = jax.nn.softmax(logits, axis=-1)
+    index = jnp.argmax(logits + gumbel, axis=-1)
     onehot = jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32)
     return onehot + probs - jax.lax.stop_gradient(probs)
 
@@ -35,10 +43,29 @@ def normal_params(out: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
 
 def policy_sample(key: jax.Array, out: jnp.ndarray, discrete: bool) -> jnp.ndarray:
     """Draw an action: one-hot [..., A] for discrete logits, or a Normal sample [..., A]."""
+    return policy_from_noise(out, policy_noise(key, out.shape[:-1], action_dim(out, discrete),
+                                               discrete), discrete)
+
+
+def action_dim(out: jnp.ndarray, discrete: bool) -> int:
+    """A, from the policy output [..., A] (discrete) or [..., 2A] (continuous)."""
+    return out.shape[-1] if discrete else out.shape[-1] // 2
+
+
+def policy_noise(key: jax.Array, shape: tuple[int, ...], dim: int, discrete: bool
+                 ) -> jnp.ndarray:
+    """The noise of `policy_from_noise` for actions of `shape` + (dim,): Gumbel draws for
+    discrete actions, standard normal draws for continuous ones."""
+    draw = jax.random.gumbel if discrete else jax.random.normal
+    return draw(key, (*shape, dim), jnp.float32)
+
+
+def policy_from_noise(out: jnp.ndarray, noise: jnp.ndarray, discrete: bool) -> jnp.ndarray:
+    """`policy_sample` with its noise given (from `policy_noise`), without gradient."""
     if discrete:
-        return jax.lax.stop_gradient(sample_onehot(key, out))
+        return jax.lax.stop_gradient(onehot_from_gumbel(out, noise))
     mean, std = normal_params(out)
-    return jax.lax.stop_gradient(mean + std * jax.random.normal(key, mean.shape))
+    return jax.lax.stop_gradient(mean + std * noise)
 
 
 def policy_mode(out: jnp.ndarray, discrete: bool) -> jnp.ndarray:

@@ -1,0 +1,73 @@
+"""The trace bookkeeping of experiments/profile_step.py, on hand-made events (no profiler run)."""
+# ruff: noqa: E501  (an HLO instruction is one long line)
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+import profile_step  # noqa: E402
+
+HLO = """
+HloModule jit_update, entry_computation_layout={()->()}
+
+ENTRY %main.1 () -> f32[] {
+  %fusion.12 = f32[4]{0} fusion(f32[4]{0} %p), kind=kLoop, calls=%fc, metadata={op_name="jit(update)/transpose(jvp(WorldModel.decode))/decoder/Conv_0/mul" source_file="x.py"}
+  custom-call.3 = bf16[8,8]{1,0} custom-call(%a, %b), custom_call_target="__cublas$gemm", metadata={op_name="jit(update)/while/body/closed_call/Actor/Dense_0/dot_general"}
+  ROOT %copy.1 = f32[] copy(%c)
+}
+"""
+
+
+def test_hlo_op_names_reads_metadata_with_and_without_percent():
+    names = profile_step.hlo_op_names(HLO)
+    assert names == {
+        "fusion.12": "jit(update)/transpose(jvp(WorldModel.decode))/decoder/Conv_0/mul",
+        "custom-call.3": "jit(update)/while/body/closed_call/Actor/Dense_0/dot_general",
+    }
+
+
+def test_scope_part_direction():
+    name = "jit(update)/transpose(jvp(WorldModel.decode))/decoder/Conv_0/mul"
+    assert profile_step.scope(name, 2) == "transpose(jvp(WorldModel.decode))/decoder"
+    assert profile_step.direction(name) == "backward"
+    assert profile_step.part(name) == "decoder"
+    # The rollout's scan is matched before the actor module that it calls.
+    assert profile_step.part("jit(update)/while/body/closed_call/Actor/Dense_0") == "imagination"
+    assert profile_step.part("jit(update)/add") == "other"
+    assert profile_step.scope("", 3) == "(unnamed)"
+
+
+@pytest.mark.parametrize("kernel, kind", [
+    ("sm90_xmma_gemm_bf16bf16_bf16f32", "matmul"), ("cutlass_80_tensorop_s1688gemm", "matmul"),
+    ("sm90_xmma_fprop_implicit_gemm_bf16", "convolution"),
+    ("cutlass_convolution_dgrad", "convolution"), ("convolve_common_engine", "convolution"),
+    ("Memcpy DtoD", "copy"), ("loop_add_fusion", "other")])
+def test_kind(kernel, kind):
+    assert profile_step.kind(kernel) == kind
+
+
+def test_busy_time_is_the_union_of_intervals():
+    events = [{"start_ns": s, "duration_ns": d} for s, d in
+              [(0, 10), (5, 10), (30, 5), (31, 2), (40, 0)]]
+    assert profile_step.busy_ns(events) == 15 + 5
+
+
+def test_summarise_per_step_and_grouped():
+    names = profile_step.hlo_op_names(HLO)
+    events = [
+        {"kernel": "loop_mul_fusion", "op": "fusion.12", "duration_ns": 3e6},
+        {"kernel": "sm90_xmma_gemm", "op": "custom-call.3", "duration_ns": 1e6},
+        {"kernel": "sm90_xmma_gemm", "op": "custom-call.3", "duration_ns": 1e6},
+        {"kernel": "memcpy", "op": "copy.1", "duration_ns": 2e6},
+    ]
+    out = profile_step.summarise(events, names, steps=2, depth=2, top=2)
+    assert out["by_part"] == {"decoder (backward)": 1.5, "imagination (forward)": 1.0,
+                              "other (forward)": 1.0}
+    assert out["by_kind"] == {"other": 1.5, "matmul": 1.0, "copy": 1.0}
+    assert out["by_direction"] == {"forward": 2.0, "backward": 1.5}
+    assert [op["op"] for op in out["top_ops"]] == ["fusion.12", "custom-call.3"]
+    assert out["top_ops"][1]["launches_per_step"] == 1.0
