@@ -143,6 +143,22 @@ def device_events(xspace_path: str, module_substring: str) -> list[dict[str, Any
     return events
 
 
+def plane_summary(xspace_path: str) -> list[dict[str, Any]]:
+    """Every plane's lines with their event counts and the stat names of a first event: what
+    `device_events` had to choose from."""
+    from jax.profiler import ProfileData
+
+    out = []
+    for plane in ProfileData.from_file(xspace_path).planes:
+        lines = []
+        for line in plane.lines:
+            events = list(line.events)
+            stats = sorted(dict(events[0].stats)) if events else []
+            lines.append({"name": line.name, "events": len(events), "stats": stats[:12]})
+        out.append({"name": plane.name, "lines": lines[:40]})
+    return out
+
+
 def busy_ns(events: list[dict[str, Any]]) -> float:
     """Length of the union of the events' intervals."""
     total, end = 0.0, -float("inf")
@@ -224,7 +240,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"no .xplane.pb under {trace_dir}")
     events = device_events(paths[0], "update")
     if not events:
-        raise SystemExit("the trace has no device events of the train step's module")
+        print("warning: the trace has no device events of the train step's module; "
+              "its planes and lines are listed under `planes`", file=sys.stderr)
+        events = [{"kernel": "", "op": "", "start_ns": 0.0, "duration_ns": 0.0, "line": "",
+                   "plane": ""}]
     kernel_ns = sum(e["duration_ns"] for e in events)
     result: dict[str, Any] = {
         "device": device.device_kind,
@@ -246,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         "busy_ms_per_step": busy_ns(events) / args.steps / 1e6,
         "kernels_per_step": len(events) / args.steps,
         "lines": sorted({f"{e['plane']} {e['line']}" for e in events}),
+        "planes": plane_summary(paths[0]),
         **summarise(events, names, args.steps, args.depth, args.top),
     }
     result["idle_fraction"] = 1.0 - result["busy_ms_per_step"] / result["traced_wall_ms"]
