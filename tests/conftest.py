@@ -9,6 +9,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from jax.experimental.compilation_cache import compilation_cache as jax_cache  # noqa: E402
 
 from twister_jax.types import Batch  # noqa: E402
 
@@ -26,13 +27,61 @@ def random_batch(rng: np.random.Generator, B: int, T: int, num_actions: int,
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", "slow: a test of a minute or more, scheduled first")
+    config.addinivalue_line("markers", "slow(seconds): a test of a minute or more (about `seconds` "
+                            "on 2 CPU cores), scheduled first")
     config.addinivalue_line("markers", "extra: left out of `make test`, run by `make test-all`")
 
 
+def cost(item) -> float:
+    """The `slow` marker's estimate of a test's seconds (60 when not given), else 0."""
+    marker = item.get_closest_marker("slow")
+    return 0.0 if marker is None else marker.kwargs.get("seconds", 60.0)
+
+
+def xdist_group(item) -> str | None:
+    marker = item.get_closest_marker("xdist_group")
+    return None if marker is None else (marker.args or (marker.kwargs.get("name"),))[0]
+
+
 def pytest_collection_modifyitems(config, items):
-    """The slow tests first, so that with several workers none of them starts last."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+    """Longest first, so that with several workers none of them starts a long test last (make
+    test schedules one test, or one `xdist_group`, at a time: --dist loadgroup). A group counts
+    as long as its tests together, and its tests run in order of their own cost."""
+    group_cost: dict[str, float] = {}
+    for item in items:
+        if (group := xdist_group(item)) is not None:
+            group_cost[group] = group_cost.get(group, 0.0) + cost(item)
+    items.sort(key=lambda item: (-group_cost.get(xdist_group(item), cost(item)), -cost(item)))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def session_compilation_cache(tmp_path_factory):
+    """One persistent compilation cache for every process of the session (the workers of a
+    parallel run and the subprocesses they start), so that a program or an op-by-op primitive
+    compiled by one of them is loaded by the others. Fresh each session, like CI's."""
+    base = tmp_path_factory.getbasetemp()
+    path = (base.parent if "PYTEST_XDIST_WORKER" in os.environ else base) / "jax-cache"
+    settings = {"jax_compilation_cache_dir": str(path),
+                "jax_persistent_cache_min_compile_time_secs": 0}
+    old = {name: getattr(jax.config, name) for name in settings}
+    old_env = {name: os.environ.get(name) for name in CACHE_ENV}
+    for name, value in settings.items():
+        jax.config.update(name, value)
+    os.environ.update({"JAX_COMPILATION_CACHE_DIR": str(path),
+                       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"})
+    jax_cache.reset_cache()  # re-read the config at the next compilation
+    yield path
+    for name, value in old.items():
+        jax.config.update(name, value)
+    for name, value in old_env.items():
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
+    jax_cache.reset_cache()
+
+
+CACHE_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
 
 
 @pytest.fixture

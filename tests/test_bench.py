@@ -22,7 +22,7 @@ NUMBERS = ("train_step_ms", "wm_step_ms", "ac_step_ms", "compile_s", "agent_step
 STRINGS = ("device", "backend", "jax_version", "preset", "command", "date")
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=140)
 def test_bench_quick_writes_its_json(tmp_path):
     out = tmp_path / "b.json"
     # LLVM -O1 compiles the debug steps about a quarter faster than -O2 for slightly slower steps.

@@ -22,6 +22,8 @@ from twister_jax import evaluate
 from twister_jax.config import TrainConfig
 from twister_jax.train import config_to_dict
 
+pytestmark = pytest.mark.xdist_group("catch-runs")  # with test_train.py's tiny run
+
 
 @pytest.fixture(scope="module", autouse=True)
 def jax_compilation_cache(tmp_path_factory):

@@ -79,6 +79,7 @@ def wm_grad_norms(loss_overrides, batch=None) -> dict[str, float]:
     return {k: float(v) for k, v in out.items()}
 
 
+@pytest.mark.slow(seconds=40)
 @pytest.mark.parametrize("discrete", [True, False])
 def test_actor_loss_moves_only_the_actor(discrete):
     agent, state, batch = discrete_setup() if discrete else setup(discrete=False)

@@ -19,7 +19,7 @@ from twister_jax.networks import WorldModel
 from twister_jax.world_model import shift_right, world_model_loss
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=90)
 def test_world_model_loss_halves_on_a_fixed_batch():
     """200 debug-size updates on one batch of 4 x 8 moving-dot frames (the debug preset's)."""
     config = dataclasses.replace(debug_agent(), batch_size=4, seq_len=8)
@@ -83,6 +83,7 @@ def cpc_accuracy_after_training(cpc_actions: bool, steps: int = 1200) -> np.ndar
     return result
 
 
+@pytest.mark.slow(seconds=55)
 def test_ac_cpc_uses_the_future_actions():
     """After 5 random moves the dot can be anywhere in reach; given the actions it is known."""
     with_actions = cpc_accuracy_after_training(True)

@@ -81,7 +81,7 @@ def test_paper_parameter_counts():
     assert count(state.critic_params) == 1_181_439
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=70)
 def test_paper_train_step_runs_on_cpu():
     """The paper's agent, whole, on a 2 x 16 batch: it compiles, runs and moves every network
     (world model, actor, critic and the slow critic)."""

@@ -49,7 +49,7 @@ def loss_curve(dtype: str, steps: int = 10) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in curve.items()}
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=70)
 def test_bfloat16_losses_track_float32():
     f32, bf16 = loss_curve("float32"), loss_curve("bfloat16")
     far = {k: (f32[k], bf16[k]) for k in TERMS

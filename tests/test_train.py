@@ -150,7 +150,14 @@ def trained(tmp_path_factory) -> Path:
 LEARNED_RETURN = 0.5
 
 
-@pytest.mark.slow
+# The tests below that train the debug agent on catch (in process or not) run on one worker, in
+# one group with test_evaluate.py, so that they compile its programs once, and the tiny run is
+# trained once.
+CATCH_RUNS = pytest.mark.xdist_group("catch-runs")
+
+
+@CATCH_RUNS
+@pytest.mark.slow(seconds=130)
 def test_debug_preset_learns_catch(tmp_path):
     """`make train` on a CPU: the debug preset from scratch, as is."""
     start = time.monotonic()
@@ -164,6 +171,7 @@ def test_debug_preset_learns_catch(tmp_path):
     assert final["return_mean"] >= LEARNED_RETURN > catch_lib.RANDOM_POLICY_RETURN
 
 
+@CATCH_RUNS
 def test_tiny_run_writes_its_logs(trained):
     final = json.loads((trained / "final.json").read_text())
     assert final["agent_steps"] == TINY_STEPS and final["updates"] == 21
@@ -183,7 +191,7 @@ def test_tiny_run_writes_its_logs(trained):
         assert ckpt.all_steps() == [26, 52]
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=80)
 @pytest.mark.parametrize("env, extra", [
     # Not in `make test` (time), in `make test-all`: the catch runs cover the discrete loop and
     # test_envs.py the ALE protocol; DMC is the only run of continuous actions through the loop.
@@ -232,7 +240,8 @@ def writing(ckpt_dir: Path) -> bool:
     return ckpt_dir.exists() and any(p.name.endswith(TMP_SUFFIX) for p in ckpt_dir.iterdir())
 
 
-@pytest.mark.slow
+@CATCH_RUNS
+@pytest.mark.slow(seconds=45)
 def test_resume_after_sigkill(tmp_path, jax_compilation_cache):
     """Killed after its first checkpoint (mid-write of the next one when the poll catches it),
     the same command resumes from the last complete checkpoint and finishes the budget."""
@@ -288,6 +297,7 @@ BAD_INPUTS = {
 }
 
 
+@CATCH_RUNS
 @pytest.mark.parametrize("overrides, expected", BAD_INPUTS.values(), ids=BAD_INPUTS.keys())
 def test_bad_input_is_refused_untouched(tmp_path, trained, capsys, overrides, expected):
     logdir = tmp_path / "run"
@@ -318,6 +328,7 @@ def test_cli_refuses_with_exit_code_2(jax_compilation_cache, args, expected):
     assert expected in error_line(proc.stderr)
 
 
+@CATCH_RUNS
 @pytest.mark.parametrize("with_config", [True, False], ids=["matching config.json", "no config"])
 def test_checkpoint_of_another_shape_is_refused(tmp_path, trained, capsys, with_config):
     """The checkpoints of the tiny run under a config whose reward and critic heads have another
@@ -337,6 +348,7 @@ def test_checkpoint_of_another_shape_is_refused(tmp_path, trained, capsys, with_
     assert snapshot(logdir) == before
 
 
+@CATCH_RUNS
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, capsys, monkeypatch):
     """NaN rewards from the ~40th agent step on: the first update that samples one stops the
     run, naming the update and the reward loss; the checkpoint of step 36 stays the latest."""
@@ -366,6 +378,7 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(tmp_path, capsys, 
     assert_finite(state)
 
 
+@CATCH_RUNS
 def test_same_seed_same_first_20_updates(tmp_path, trained):
     other = tmp_path / "run"
     train.train(train.parse_config(tiny_args(steps=TINY_STEPS, checkpoint_every=26,
