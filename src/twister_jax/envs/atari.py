@@ -17,6 +17,7 @@ for. Game names are snake_case ALE ROM ids (`pong`, `ms_pacman`, `james_bond`, .
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -203,5 +204,10 @@ class AtariEnv:
 
 def make_atari(game: str, num_envs: int, seed: int, max_frames: int = MAX_FRAMES) -> LoopVecEnv:
     """N copies of one game with independent seeds; discrete actions (the minimal set)."""
-    envs = [AtariEnv(game, s, max_frames) for s in sub_seeds(seed, num_envs)]
+    return atari_from_seeds(game, sub_seeds(seed, num_envs), max_frames)
+
+
+def atari_from_seeds(game: str, seeds: Sequence[int], max_frames: int = MAX_FRAMES) -> LoopVecEnv:
+    """One copy of the game per seed (`make_atari` with the sub-seeds given)."""
+    envs = [AtariEnv(game, s, max_frames) for s in seeds]
     return LoopVecEnv(envs, ActionSpec(discrete=True, dim=envs[0].num_actions))

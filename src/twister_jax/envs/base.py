@@ -146,16 +146,22 @@ class LoopVecEnv(VecEnv):
             env.close()
 
     def _check_actions(self, actions: np.ndarray) -> np.ndarray:
-        actions = np.asarray(actions)
-        n, dim = self.num_envs, self.action_spec.dim
-        if self.action_spec.discrete:
-            if actions.shape != (n,) or not np.issubdtype(actions.dtype, np.integer):
-                raise ValueError(
-                    f"expected int actions of shape ({n},), got {actions.dtype} {actions.shape}"
-                )
-            if actions.min() < 0 or actions.max() >= dim:
-                raise ValueError(f"discrete actions must lie in [0, {dim}), got {actions}")
-            return actions.astype(np.int64)
-        if actions.shape != (n, dim):
-            raise ValueError(f"expected float actions of shape ({n}, {dim}), got {actions.shape}")
-        return np.clip(actions.astype(np.float32), -1.0, 1.0)
+        return check_actions(actions, self.num_envs, self.action_spec)
+
+
+def check_actions(actions: np.ndarray, num_envs: int, spec: ActionSpec) -> np.ndarray:
+    """`actions` for `VecEnv.step` checked and normalised: int64 [N], or float32 [N, dim]
+    clipped to [-1, 1]. Raises ValueError for a wrong shape, dtype or discrete index."""
+    actions = np.asarray(actions)
+    n, dim = num_envs, spec.dim
+    if spec.discrete:
+        if actions.shape != (n,) or not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(
+                f"expected int actions of shape ({n},), got {actions.dtype} {actions.shape}"
+            )
+        if actions.min() < 0 or actions.max() >= dim:
+            raise ValueError(f"discrete actions must lie in [0, {dim}), got {actions}")
+        return actions.astype(np.int64)
+    if actions.shape != (n, dim):
+        raise ValueError(f"expected float actions of shape ({n}, {dim}), got {actions.shape}")
+    return np.clip(actions.astype(np.float32), -1.0, 1.0)

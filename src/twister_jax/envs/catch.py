@@ -17,6 +17,8 @@ keeps its column uniform, so it ends under the ball with probability 1/4. So doe
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from twister_jax.envs.base import OBS_SHAPE, ActionSpec, LoopVecEnv, StepResult, sub_seeds
@@ -68,5 +70,10 @@ class CatchEnv:
 
 def make_catch(num_envs: int, seed: int) -> LoopVecEnv:
     """N games of catch with independent seeds; 3 discrete actions."""
-    envs = [CatchEnv(s) for s in sub_seeds(seed, num_envs)]
+    return catch_from_seeds(sub_seeds(seed, num_envs))
+
+
+def catch_from_seeds(seeds: Sequence[int]) -> LoopVecEnv:
+    """One game of catch per seed (`make_catch` with the sub-seeds given)."""
+    envs = [CatchEnv(s) for s in seeds]
     return LoopVecEnv(envs, ActionSpec(discrete=True, dim=CatchEnv.num_actions))

@@ -15,6 +15,7 @@ Task names are `<domain>_<task>` (`walker_run`, `cartpole_swingup`, `ball_in_cup
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first import of dm_control/mujoco
 
@@ -90,5 +91,10 @@ class DMCEnv:
 
 def make_dmc(name: str, num_envs: int, seed: int, max_frames: int = MAX_FRAMES) -> LoopVecEnv:
     """N copies of one task with independent seeds; continuous actions in [-1, 1]."""
-    envs = [DMCEnv(name, s, max_frames) for s in sub_seeds(seed, num_envs)]
+    return dmc_from_seeds(name, sub_seeds(seed, num_envs), max_frames)
+
+
+def dmc_from_seeds(name: str, seeds: Sequence[int], max_frames: int = MAX_FRAMES) -> LoopVecEnv:
+    """One copy of the task per seed (`make_dmc` with the sub-seeds given)."""
+    envs = [DMCEnv(name, s, max_frames) for s in seeds]
     return LoopVecEnv(envs, ActionSpec(discrete=False, dim=envs[0].action_dim))
