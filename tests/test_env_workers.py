@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import gc
+import json
 import os
 import signal
 import time
@@ -16,6 +17,7 @@ import time
 import numpy as np
 import pytest
 
+from twister_jax import config as configs
 from twister_jax.envs import make_env
 from twister_jax.envs.base import ActionSpec, LoopVecEnv, StepResult
 from twister_jax.envs.catch import CatchEnv
@@ -175,3 +177,27 @@ def test_close_terminates_a_worker_that_does_not_exit():
     start = time.monotonic()
     env.close()  # the worker sleeps in its envs' close(): terminated after 0.5 s
     assert time.monotonic() - start < 5 and gone(pid)
+
+
+# ------------------------------------------------------------------------------------- config
+
+
+def test_worker_count_is_a_config_field_that_may_differ_on_resume(tmp_path):
+    # Imported here: the workers of the tests above import this module, and need no agent.
+    from twister_jax.checkpoint import check_run_config
+    from twister_jax.evaluate import load_config
+    from twister_jax.train import KEYS_THAT_MAY_DIFFER_ON_RESUME, config_to_dict
+
+    assert configs.debug().env_workers == configs.TrainConfig().env_workers == 0
+    assert configs.atari100k().env_workers == configs.dmc().env_workers == 8
+    run = config_to_dict(configs.atari100k())
+    check_run_config(tmp_path, run)
+    faster = dict(run, env_workers=16)
+    assert check_run_config(tmp_path, faster, KEYS_THAT_MAY_DIFFER_ON_RESUME, write=False)
+
+    # A config.json written before the field existed: resumable, and evaluate reads it with
+    # the preset's worker count.
+    old = {k: v for k, v in run.items() if k != "env_workers"}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert check_run_config(tmp_path, run, KEYS_THAT_MAY_DIFFER_ON_RESUME, write=False)
+    assert load_config(str(tmp_path)) == configs.atari100k()

@@ -211,6 +211,10 @@ class TrainConfig:
     """Episodes of the final evaluation (the protocol: Atari 100, DMC 10)."""
     eval_envs: int = 16
     """Evaluation environments run in parallel."""
+    env_workers: int = 0
+    """Worker processes that step the evaluation envs, and the training envs when num_envs > 1
+    (at most one per env; 0: the main process steps them one after the other). Results do not
+    depend on it, so a run may be resumed with another value."""
     checkpoint_every: int = 10_000
     """Agent steps between checkpoints (one is always written at the end)."""
     log_every: int = 250
@@ -239,15 +243,16 @@ def gpu_agent() -> AgentConfig:
 
 def atari100k(env: str = "atari:pong") -> TrainConfig:
     """The paper's Atari 100k setting: 100k agent steps, 1 env, 1 update per step, 100 eval
-    episodes."""
-    return TrainConfig(env=env, preset="atari100k", agent=gpu_agent())
+    episodes; the 16 eval envs are stepped in 8 worker processes (for a machine of 16 cores)."""
+    return TrainConfig(env=env, preset="atari100k", env_workers=8, agent=gpu_agent())
 
 
 def dmc(env: str = "dmc:walker_run") -> TrainConfig:
-    """DMC from pixels: 1M frames = 500k agent steps over 4 envs, 2 updates per env step."""
+    """DMC from pixels: 1M frames = 500k agent steps over 4 envs, 2 updates per env step; the 4
+    training envs (one a worker) and the 10 eval envs are stepped in up to 8 worker processes."""
     return TrainConfig(env=env, preset="dmc", steps=500_000, num_envs=4, updates_per_step=0.5,
                        eval_every=50_000, eval_episodes=10, final_eval_episodes=10,
-                       eval_envs=10, checkpoint_every=50_000, agent=gpu_agent())
+                       eval_envs=10, env_workers=8, checkpoint_every=50_000, agent=gpu_agent())
 
 
 def debug(env: str = "builtin:catch") -> TrainConfig:

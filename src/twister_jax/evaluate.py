@@ -20,6 +20,7 @@ from typing import Any
 
 import jax
 
+from twister_jax import config as configs
 from twister_jax.agent import make_agent
 from twister_jax.checkpoint import CONFIG_FILE, Checkpointer, CheckpointMismatch
 from twister_jax.config import TrainConfig
@@ -95,10 +96,20 @@ def load_config(logdir: str) -> TrainConfig:
         raise UsageError(f"cannot read {path}: {e.strerror}") from None
     except json.JSONDecodeError as e:
         raise UsageError(f"{path} is not JSON: {e}") from None
+    if isinstance(data, dict) and "env_workers" not in data:
+        data["env_workers"] = _preset_env_workers(data)  # written before the field existed
     try:
         return config_from_dict(TrainConfig, data)
     except ValueError as e:
         raise UsageError(f"{path} is not a config of this version: {e}") from None
+
+
+def _preset_env_workers(data: dict) -> int:
+    """The env_workers of the preset named in a config dict (TrainConfig's default if none):
+    the worker count does not change results, so a config.json without it is still this run's."""
+    preset = configs.PRESETS.get(data.get("preset"))
+    env = data.get("env")
+    return preset(env).env_workers if preset and isinstance(env, str) else TrainConfig.env_workers
 
 
 # ---------------------------------------------------------------------------------------------
@@ -118,12 +129,13 @@ def _quiet_absl():
 
 
 def evaluate_logdir(logdir: str, episodes: int | None = None, envs: int | None = None,
-                    seed: int | None = None, video: bool = True) -> dict[str, Any]:
+                    seed: int | None = None, video: bool = True,
+                    workers: int | None = None) -> dict[str, Any]:
     """Greedy episodes of the latest checkpoint of `logdir`; writes and returns the result.
 
-    episodes, envs, seed: default to the run's final_eval_episodes, eval_envs (at most
-    `episodes`) and seed. Raises UsageError for a logdir, config or checkpoint that cannot be
-    used.
+    episodes, envs, seed, workers: default to the run's final_eval_episodes, eval_envs (at most
+    `episodes`), seed and env_workers (processes that step the envs; 0: this one; the returns do
+    not depend on it). Raises UsageError for a logdir, config or checkpoint that cannot be used.
     """
     if not os.path.isdir(logdir):
         raise UsageError(f"no run directory {logdir}")
@@ -131,8 +143,11 @@ def evaluate_logdir(logdir: str, episodes: int | None = None, envs: int | None =
     episodes = cfg.final_eval_episodes if episodes is None else episodes
     envs = min(cfg.eval_envs, episodes) if envs is None else envs
     seed = cfg.seed if seed is None else seed
+    workers = cfg.env_workers if workers is None else workers
     if episodes < 1 or envs < 1:
         raise UsageError(f"--episodes and --envs must be at least 1, got {episodes} and {envs}")
+    if workers < 0:
+        raise UsageError(f"--workers must be at least 0, got {workers}")
     ckpt_dir = os.path.join(logdir, "checkpoints")
     step = None
     if os.path.isdir(ckpt_dir):
@@ -143,7 +158,7 @@ def evaluate_logdir(logdir: str, episodes: int | None = None, envs: int | None =
         raise UsageError(f"no checkpoint in {ckpt_dir}")
     use_compile_cache(cfg.compile_cache)
     try:
-        env = make_env(cfg.env, envs, seed + SEED_OFFSET)
+        env = make_env(cfg.env, envs, seed + SEED_OFFSET, workers)
     except ValueError as e:
         raise UsageError(str(e)) from None
     try:
@@ -189,6 +204,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--envs", type=int, default=None,
                         help="environments run in parallel (default: the run's eval_envs, at "
                              "most --episodes)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="worker processes that step the envs, at most one per env; 0 steps "
+                             "them in this process; the returns are the same either way "
+                             "(default: the run's env_workers: atari100k and dmc 8, debug 0)")
     parser.add_argument("--seed", type=int, default=None,
                         help=f"seed of the policy and of the envs (seeded with seed + "
                              f"{SEED_OFFSET}) (default: the run's seed)")
@@ -202,7 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
         args = parse_args(argv)
-        result = evaluate_logdir(args.logdir, args.episodes, args.envs, args.seed, args.video)
+        result = evaluate_logdir(args.logdir, args.episodes, args.envs, args.seed, args.video,
+                                 args.workers)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

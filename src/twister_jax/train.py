@@ -50,6 +50,10 @@ LOSS_KEYS = ("wm/reconstruction", "wm/reward", "wm/continue", "wm/kl", "wm/cpc",
              "ac/actor_loss", "ac/critic_loss")
 
 
+# Config fields a resumed run may change: the budget, and where and how fast it runs.
+KEYS_THAT_MAY_DIFFER_ON_RESUME = ("steps", "logdir", "compile_cache", "env_workers")
+
+
 class UsageError(ValueError):
     """A bad command-line value or a logdir that cannot be used: reported in one line, exit 2."""
 
@@ -159,22 +163,31 @@ def use_compile_cache(path: str) -> None:
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run (or resume) training; returns the final evaluation's score entry."""
+    with contextlib.ExitStack() as envs:  # closes the envs (stops their workers) on any exit
+        return _train(cfg, envs)
+
+
+def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     use_compile_cache(cfg.compile_cache)
     logdir = cfg.logdir or os.path.join("logs", f"{cfg.env.replace(':', '-')}-{cfg.preset}"
                                                 f"-seed{cfg.seed}")
+    if cfg.env_workers < 0:
+        raise UsageError(f"--env-workers must be at least 0, got {cfg.env_workers}")
     try:
-        env = make_env(cfg.env, cfg.num_envs, cfg.seed)
+        env = envs.enter_context(make_env(cfg.env, cfg.num_envs, cfg.seed,
+                                          cfg.env_workers if cfg.num_envs > 1 else 0))
     except ValueError as e:
         raise UsageError(str(e)) from None
     os.makedirs(logdir, exist_ok=True)
     run_config = config_to_dict(dataclasses.replace(cfg, logdir=logdir))
     try:  # config.json is written only once the checkpoint too is known to fit
         check_run_config(logdir, run_config, write=False,
-                         keys_that_may_differ=("steps", "logdir", "compile_cache"))
+                         keys_that_may_differ=KEYS_THAT_MAY_DIFFER_ON_RESUME)
     except RunMismatch as e:
         raise UsageError(f"{logdir} belongs to a different run: {e}") from None
 
-    eval_env = make_env(cfg.env, cfg.eval_envs, cfg.seed + 1_000_003)
+    eval_env = envs.enter_context(make_env(cfg.env, cfg.eval_envs, cfg.seed + 1_000_003,
+                                           cfg.env_workers))
     spec = env.action_spec
     agent = make_agent(cfg.agent, spec)
     root = jax.random.PRNGKey(cfg.seed)
