@@ -15,6 +15,8 @@ Measured (medians after warm-up; compilation is timed apart, as `compile_s`):
   compile_cached_s  the train step's compilation again from the persistent compilation cache
   policy_step_ms    `Agent.policy_step` for 1 and 16 envs, action fetched to the host
   env_steps_per_s   atari:pong (1 env) and dmc:walker_run (4 envs), random actions
+  eval_env          atari:pong as the atari100k preset evaluates: 16 envs in its env_workers
+                    worker processes (2 with --quick), and the same 16 in one process
   agent_steps_per_s real training on atari:pong with `train.train`, prefill and compilation
                     excluded; projected_100k_min extrapolates it to an Atari 100k run
   train_step_flops  XLA's cost analysis of the compiled train step (a `lax.scan` body is counted
@@ -66,6 +68,8 @@ from twister_jax.world_model import Posterior, world_model_loss  # noqa: E402
 
 PONG_ACTIONS = 6
 ENVS = {"atari:pong": 1, "dmc:walker_run": 4}  # benchmarked envs -> parallel sub-envs
+EVAL_ENV = "atari:pong"  # benchmarked in the evaluation configuration of the atari100k preset
+QUICK_EVAL_WORKERS = 2  # --quick: fewer worker processes to start
 POLICY_ENVS = (1, 16)
 PONG_EPISODE_STEPS = 4000  # assumed agent steps of one evaluation episode of Pong
 TARGET_STEPS = 100_000
@@ -358,9 +362,10 @@ def bench_policy(agent: Agent, state: TrainState, obs: np.ndarray, keys: list,
     return ms
 
 
-def bench_env(name: str, num_envs: int, agent_steps: int, seed: int) -> float:
-    """Agent steps per second of `name` with `num_envs` sub-envs and uniform random actions."""
-    env = make_env(name, num_envs, seed)
+def bench_env(name: str, num_envs: int, agent_steps: int, seed: int, workers: int = 0) -> float:
+    """Agent steps per second of `name` with `num_envs` sub-envs and uniform random actions,
+    stepped in `workers` worker processes (0: in this one); the workers' start is not timed."""
+    env = make_env(name, num_envs, seed, workers)
     try:
         rng, spec = np.random.default_rng(seed), env.action_spec
         env.reset()
@@ -385,6 +390,28 @@ def bench_envs(args) -> tuple[dict[str, float | None], dict[str, str]]:
         except Exception as e:  # a missing ROM, renderer or package: recorded, not fatal
             rates[name], errors[name] = None, f"{type(e).__name__}: {e}"
     return rates, errors
+
+
+def bench_eval_env(args) -> dict[str, Any]:
+    """Agent steps per second of EVAL_ENV with the atari100k preset's eval_envs and
+    env_workers (at most QUICK_EVAL_WORKERS with --quick), and of the same envs in one process
+    (what evaluation cost before env workers)."""
+    run = configs.atari100k()
+    workers = min(run.env_workers, QUICK_EVAL_WORKERS) if args.quick else run.env_workers
+    info: dict[str, Any] = {"env": EVAL_ENV, "num_envs": run.eval_envs, "workers": workers,
+                            "agent_steps_per_s": None, "loop_agent_steps_per_s": None,
+                            "error": None}
+    if EVAL_ENV in args.skip_env or EVAL_ENV.split(":")[0] in args.skip_env:
+        info["error"] = "skipped"
+        return info
+    steps = max(args.env_steps, 4 * run.eval_envs)  # at least 4 vector steps
+    try:
+        info["agent_steps_per_s"] = bench_env(EVAL_ENV, run.eval_envs, steps, args.seed,
+                                              workers)
+        info["loop_agent_steps_per_s"] = bench_env(EVAL_ENV, run.eval_envs, steps, args.seed)
+    except Exception as e:  # a missing ROM, or a worker that could not start: recorded
+        info["error"] = f"{type(e).__name__}: {e}"
+    return info
 
 
 def bench_training(agent_cfg: AgentConfig, args) -> dict[str, Any]:
@@ -433,12 +460,24 @@ def bench_training(agent_cfg: AgentConfig, args) -> dict[str, Any]:
 
 
 def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
-                 pong_steps_per_s: float | None) -> dict[str, Any]:
+                 pong_steps_per_s: float | None,
+                 eval_steps_per_s: float | None = None) -> dict[str, Any]:
     """Minutes of an Atari 100k run of the atari100k schedule: prefill at the acting rate, the
-    rest at the measured training rate, and the periodic and final greedy evaluations."""
+    rest at the measured training rate, and the periodic and final greedy evaluations.
+
+    eval_steps_per_s: the Pong rate of the evaluation envs as the preset runs them (eval_envs
+    in env_workers processes); without it, an evaluation vector step costs eval_envs steps of
+    the single-env rate (the envs stepped one after the other)."""
     run = configs.atari100k()
     env_s = 1.0 / pong_steps_per_s if pong_steps_per_s else 0.0  # per agent step, one env
-    eval_step_s = policy_ms[str(run.eval_envs)] * 1e-3 + run.eval_envs * env_s
+    if eval_steps_per_s:
+        eval_env_s = run.eval_envs / eval_steps_per_s  # one vector step of the eval envs
+        eval_source = ("eval_envs Pong env steps at eval_env_steps_per_s (measured in "
+                       "eval_env.workers worker processes)")
+    else:
+        eval_env_s = run.eval_envs * env_s
+        eval_source = "eval_envs Pong env steps at the one-env rate, one after the other"
+    eval_step_s = policy_ms[str(run.eval_envs)] * 1e-3 + eval_env_s
     periodic = (TARGET_STEPS // run.eval_every) * math.ceil(run.eval_episodes / run.eval_envs)
     final = math.ceil(run.final_eval_episodes / run.eval_envs)
     out = {
@@ -447,12 +486,14 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
             "eval_envs": run.eval_envs, "eval_every": run.eval_every,
             "eval_episodes": run.eval_episodes, "final_eval_episodes": run.final_eval_episodes,
             "episode_agent_steps": PONG_EPISODE_STEPS,
+            "env_workers": run.env_workers, "eval_env_steps_per_s": eval_steps_per_s,
             "notes": "prefill steps cost policy_step_ms[1] + one Pong env step; every other "
                      "step costs 1 / agent_steps_per_s; an evaluation runs ceil(episodes / "
                      "eval_envs) episodes per sub-env, each of episode_agent_steps vector "
-                     "steps of policy_step_ms[eval_envs] + eval_envs Pong env steps; "
+                     "steps of policy_step_ms[eval_envs] + " + eval_source + "; "
                      "checkpoints, replay saving and video writing are left out"
-                     + ("" if pong_steps_per_s else "; no Pong env rate: env time left out"),
+                     + ("" if pong_steps_per_s or eval_steps_per_s
+                        else "; no Pong env rate: env time left out"),
         },
         "prefill_min": run.prefill * (policy_ms["1"] * 1e-3 + env_s) / 60,
         "eval_min": (periodic + final) * PONG_EPISODE_STEPS * eval_step_s / 60,
@@ -493,7 +534,7 @@ def print_table(result: dict[str, Any]) -> None:
             return "-"
         return (f"{value:.4g}" if isinstance(value, float) else str(value)) + unit
 
-    pm, env = result["policy_step_ms"], result["env_steps_per_s"]
+    pm, env, ev = result["policy_step_ms"], result["env_steps_per_s"], result["eval_env"]
     rows = [
         ("device", f"{result['device']} ({result['backend']}, jax {result['jax_version']})"),
         ("preset", f"{result['preset']} {result['dtype']}, B={result['B']} T={result['T']}"),
@@ -510,6 +551,9 @@ def print_table(result: dict[str, Any]) -> None:
          + f"  = {fmt(result['train_step_tflops_jaxpr'], ' TFLOP/s')}"),
         *[(f"policy_step x{n}", fmt(ms, " ms")) for n, ms in pm.items()],
         *[(f"env {name}", fmt(rate, " steps/s")) for name, rate in env.items()],
+        (f"env {ev['env']} x{ev['num_envs']}", f"{fmt(ev['agent_steps_per_s'], ' steps/s')} "
+         f"in {ev['workers']} workers, {fmt(ev['loop_agent_steps_per_s'], ' steps/s')} in one "
+         f"process"),
         ("agent steps/s", fmt(result["agent_steps_per_s"])),
         ("100k projection", fmt(result["projected_100k_min"], " min")),
         ("peak memory", fmt(result["peak_memory_gb"], " GiB")),
@@ -549,12 +593,13 @@ def main(argv: list[str] | None = None) -> int:
         learning = timed("learning", bench_learning, agent, args, rng)
         peak = peak_memory_gb()  # the micro-benchmarks only: train_step dominates
         rates, env_errors = timed("envs", bench_envs, args)
+        eval_env = timed("eval env", bench_eval_env, args)
         training = timed("training", bench_training, agent_cfg, args)
     finally:
         if cache_dir:
             shutil.rmtree(cache_dir, ignore_errors=True)
     projection = project_100k(training["agent_steps_per_s"], learning["policy_step_ms"],
-                              rates.get("atari:pong"))
+                              rates.get("atari:pong"), eval_env["agent_steps_per_s"])
     result = {
         "device": device.device_kind,
         "backend": jax.default_backend(),
@@ -577,6 +622,8 @@ def main(argv: list[str] | None = None) -> int:
         "env_steps_per_s": rates,
         "env_errors": env_errors,
         "env_num_envs": dict(ENVS),
+        "eval_env_steps_per_s": eval_env["agent_steps_per_s"],
+        "eval_env": eval_env,
         "agent_steps_per_s": training["agent_steps_per_s"],
         "training": training,
         "projected_100k_min": projection["total_min"],
