@@ -2,7 +2,8 @@
 
 Every environment family implements one *single* environment (`SingleEnv`: reset, step, close)
 and is wrapped by `LoopVecEnv`, which steps N of them in a plain loop and applies the automatic
-reset rule shared by all families (DreamerV3 style):
+reset rule shared by all families (DreamerV3 style; `ProcessVecEnv` of `twister_jax.envs.process`
+runs `LoopVecEnv`s of slices of the sub-envs in worker processes, so the rule is the same):
 
   step k returns is_last[i] = True   ->  step k+1 ignores actions[i], resets sub-env i and returns
                                          its first observation with is_first[i] = True, reward 0.
