@@ -1,17 +1,21 @@
 """Where the time of one train step goes on the device: a kernel-level profile, as one JSON file.
 
     python experiments/profile_step.py --dtype bfloat16 --out /tmp/profile.json
+    python experiments/profile_step.py --dtype bfloat16 --part ac    # imagination + actor-critic
     python experiments/profile_step.py --preset debug --steps 2     # a CPU smoke run
 
-The paper agent's jitted `Agent.train_step` runs on a synthetic batch (as in `bench.py`): first
-`--timed` steps without the profiler (their median is `step_ms`), then `--steps` steps under
-`jax.profiler.trace`. Every device event of the traced steps that names an HLO instruction is
-kept, and each instruction is mapped to the JAX name stack of its metadata (`op_name` in the
-compiled HLO), so that a kernel is attributed to the module and the differentiation pass that
-made it. The JSON has, per traced step: the wall time, the device's busy time (the union of its
-kernel intervals) and the number of kernels; and the kernel time summed by scope (`by_scope`,
-the first components of the name stack), by coarse part (`by_part`, see `PARTS`), by kernel
-kind (`by_kind`: matmul, convolution, copy, other) and the `--top` costliest instructions.
+The paper agent's jitted `Agent.train_step` (`--part train`), or one of its two halves (`--part
+wm`: the world-model update; `--part ac`: imagination and the actor-critic update from a
+synthetic posterior, which compiles in a fraction of the train step's time) runs on a synthetic
+batch (as in `bench.py`): first `--timed` steps without the profiler (their median is
+`step_ms`), then `--steps` steps under `jax.profiler.trace`. Every device event of the traced
+steps that names an HLO instruction is kept, and each instruction is mapped to the JAX name
+stack of its metadata (`op_name` in the compiled HLO), so that a kernel is attributed to the
+module and the differentiation pass that made it. The JSON has, per traced step: the wall time,
+the device's busy time (the union of its kernel intervals) and the number of kernels; and the
+kernel time summed by scope (`by_scope`, the first components of the name stack), by coarse part
+(`by_part`, see `PARTS`), by kernel kind (`by_kind`: matmul, convolution, copy, other) and the
+`--top` costliest instructions.
 Impure (timers, profiler files): nothing here is meant to run under jit.
 """
 
@@ -33,10 +37,12 @@ from typing import Any
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import bench  # noqa: E402  (also puts src/ on the path when not installed)
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from twister_jax.agent import make_agent  # noqa: E402
 from twister_jax.envs.base import ActionSpec  # noqa: E402
+from twister_jax.world_model import Posterior  # noqa: E402
 
 # Coarse parts of the train step, by the first matching substring of an instruction's name
 # stack (in this order). `imagination` is the rollout's scan; its actor, prior and TSSM calls
@@ -54,6 +60,8 @@ PARTS = (
     ("returns", ("lambda_returns",)),
     ("random", ("_gumbel", "_uniform", "threefry", "categorical")),
 )
+# --part -> the name of its jitted function, which XLA's module name contains.
+PART_MODULES = {"train": "update", "wm": "wm_step", "ac": "ac_step"}
 SKIP_LINES = ("XLA Modules", "XLA Ops", "Steps", "Framework", "Source", "XLA TraceMe")
 
 
@@ -61,6 +69,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=("paper", "debug"), default="paper")
+    p.add_argument("--part", choices=tuple(PART_MODULES), default="train",
+                   help="train: Agent.train_step; wm: its world-model update; ac: imagination "
+                        "and the actor-critic update from a synthetic posterior")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
     p.add_argument("--unroll", type=int, default=1,
                    help="ActorCriticConfig.unroll: imagination steps per scan iteration")
@@ -204,6 +215,24 @@ def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, d
     return out
 
 
+def synthetic_posterior(agent, rng: np.random.Generator) -> Posterior:
+    """A posterior of the config's B x T shape, as the world-model pass returns it: one-hot
+    latents, normal h, keys and values in the compute dtype, a few episode starts."""
+    c, cfg = agent.config.model, agent.config
+    B, T = cfg.batch_size, cfg.seq_len
+    dtype = jnp.dtype(c.compute_dtype)
+    z = np.eye(c.num_classes, dtype=np.float32)[rng.integers(0, c.num_classes,
+                                                             (B, T, c.num_latents))]
+    kv = (c.num_blocks, B, T, c.num_heads, c.width // c.num_heads)
+    first = rng.random((B, T)) < 0.01
+    first[:, 0] = True
+    return jax.device_put(Posterior(
+        z=z.reshape(B, T, -1), h=jnp.asarray(rng.normal(size=(B, T, c.width)), dtype),
+        keys=jnp.asarray(rng.normal(size=kv), dtype),
+        values=jnp.asarray(rng.normal(size=kv), dtype), is_first=first,
+        continues=np.ones((B, T), np.float32)))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     device = jax.devices()[0]
@@ -215,17 +244,23 @@ def main(argv: list[str] | None = None) -> int:
     batch = jax.device_put(bench.synthetic_batch(rng, agent_cfg.batch_size, agent_cfg.seq_len,
                                                  agent.action_spec.dim))
     keys = bench.step_keys(args.seed + 1, 3 + args.timed + args.steps)
+    if args.part == "train":
+        jitted, data = agent.train_step, batch
+    elif args.part == "wm":
+        jitted, data = bench.make_wm_step(agent), batch
+    else:
+        jitted, data = bench.make_ac_step(agent), synthetic_posterior(agent, rng)
     start = time.perf_counter()
-    compiled = agent.train_step.lower(state, batch, keys[0]).compile()
+    compiled = jitted.lower(state, data, keys[0]).compile()
     compile_s = time.perf_counter() - start
     names = hlo_op_names(compiled.as_text())
     print(f"compiled in {compile_s:.1f} s; {len(names)} named instructions", flush=True)
     if args.compile_only:
         return 0
 
-    step = lambda s, k: agent.train_step(s, batch, k)
+    step = lambda s, k: jitted(s, data, k)
     state, step_ms = bench.median_step_ms(step, state, keys[:3 + args.timed], 3)
-    print(f"train step: {step_ms:.2f} ms (median of {args.timed})", flush=True)
+    print(f"{args.part} step: {step_ms:.2f} ms (median of {args.timed})", flush=True)
 
     trace_dir = tempfile.mkdtemp(prefix="profile-step-")
     walls = []
@@ -238,9 +273,9 @@ def main(argv: list[str] | None = None) -> int:
     paths = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
     if not paths:
         raise SystemExit(f"no .xplane.pb under {trace_dir}")
-    events = device_events(paths[0], "update")
+    events = device_events(paths[0], PART_MODULES[args.part])
     if not events:
-        print("warning: the trace has no device events of the train step's module; "
+        print("warning: the trace has no device events of the step's module; "
               "its planes and lines are listed under `planes`", file=sys.stderr)
         events = [{"kernel": "", "op": "", "start_ns": 0.0, "duration_ns": 0.0, "line": "",
                    "plane": ""}]
@@ -250,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         "backend": jax.default_backend(),
         "jax_version": jax.__version__,
         "preset": args.preset,
+        "part": args.part,
         "dtype": args.dtype,
         "unroll": args.unroll,
         "B": agent_cfg.batch_size,
