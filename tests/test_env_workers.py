@@ -170,6 +170,28 @@ def test_a_worker_that_cannot_build_its_envs():
         ProcessVecEnv(functools.partial(exploding_envs, fail_at_build=True), [1], workers=1)
 
 
+def test_an_interrupt_between_the_sends_closes_the_env(monkeypatch):
+    """After worker 0 got its step and before worker 1 did, the pipes are out of step: the env
+    must not stay open to return worker 0's stale answers later."""
+    env = make_env("builtin:catch", 2, seed=0, workers=2)
+    workers = pids(env)
+    env.reset()
+    send, calls = env._send, []
+
+    def interrupted(conn, message):
+        calls.append(message)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        send(conn, message)
+
+    monkeypatch.setattr(env, "_send", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        env.step(np.zeros(2, np.int64))
+    assert env.closed and all(gone(pid) for pid in workers)
+    with pytest.raises(RuntimeError, match="closed"):
+        env.step(np.zeros(2, np.int64))
+
+
 def test_close_terminates_a_worker_that_does_not_exit():
     env = ProcessVecEnv(slow_to_close, [1], workers=1, close_timeout=0.5)
     env.reset()
@@ -186,7 +208,7 @@ def test_worker_count_is_a_config_field_that_may_differ_on_resume(tmp_path):
     # Imported here: the workers of the tests above import this module, and need no agent.
     from twister_jax.checkpoint import check_run_config
     from twister_jax.evaluate import load_config
-    from twister_jax.train import KEYS_THAT_MAY_DIFFER_ON_RESUME, config_to_dict
+    from twister_jax.train import KEYS_THAT_MAY_DIFFER_ON_RESUME, UsageError, config_to_dict
 
     assert configs.debug().env_workers == configs.TrainConfig().env_workers == 0
     assert configs.atari100k().env_workers == configs.dmc().env_workers == 8
@@ -201,3 +223,7 @@ def test_worker_count_is_a_config_field_that_may_differ_on_resume(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(old))
     assert check_run_config(tmp_path, run, KEYS_THAT_MAY_DIFFER_ON_RESUME, write=False)
     assert load_config(str(tmp_path)) == configs.atari100k()
+    # ... and one with a malformed preset is refused as a bad input, not with a traceback.
+    (tmp_path / "config.json").write_text(json.dumps(dict(old, preset=["atari100k"])))
+    with pytest.raises(UsageError, match="not a config of this version"):
+        load_config(str(tmp_path))

@@ -249,7 +249,7 @@ def atari100k(env: str = "atari:pong") -> TrainConfig:
 
 def dmc(env: str = "dmc:walker_run") -> TrainConfig:
     """DMC from pixels: 1M frames = 500k agent steps over 4 envs, 2 updates per env step; the 4
-    training envs (one a worker) and the 10 eval envs are stepped in up to 8 worker processes."""
+    training envs are stepped in 4 worker processes (one each) and the 10 eval envs in 8 more."""
     return TrainConfig(env=env, preset="dmc", steps=500_000, num_envs=4, updates_per_step=0.5,
                        eval_every=50_000, eval_episodes=10, final_eval_episodes=10,
                        eval_envs=10, env_workers=8, checkpoint_every=50_000, agent=gpu_agent())

@@ -107,8 +107,8 @@ def load_config(logdir: str) -> TrainConfig:
 def _preset_env_workers(data: dict) -> int:
     """The env_workers of the preset named in a config dict (TrainConfig's default if none):
     the worker count does not change results, so a config.json without it is still this run's."""
-    preset = configs.PRESETS.get(data.get("preset"))
-    env = data.get("env")
+    name, env = data.get("preset"), data.get("env")
+    preset = configs.PRESETS.get(name) if isinstance(name, str) else None
     return preset(env).env_workers if preset and isinstance(env, str) else TrainConfig.env_workers
 
 

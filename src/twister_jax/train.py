@@ -305,8 +305,6 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     finally:
         bar.close()
         logger.close()
-        env.close()
-        eval_env.close()
     with open(os.path.join(logdir, "final.json"), "w") as f:
         json.dump({"env": cfg.env, "seed": cfg.seed, "agent_steps": counters["agent_steps"],
                    "updates": counters["updates"], **final}, f, indent=2)

@@ -11,8 +11,9 @@ Threads would not help: stepping an emulator is many small NumPy and Python call
 GIL. Workers are started with `spawn` (never `fork`: the parent may already run JAX's threads),
 so the factory must be picklable (a module-level function or a `functools.partial` of one), and
 a script that makes such an env needs the `if __name__ == "__main__":` guard (a spawned child
-imports the parent's main module). Each worker imports NumPy, the env family and JAX (through
-`twister_jax.types`), about 1.5 s of CPU once at start.
+imports the parent's main module). Each worker imports NumPy, the env family, JAX (through
+`twister_jax.types`) and the parent's main module (under `python -m twister_jax.train`, the
+whole agent: about 4 s of CPU and 215 MB here), once at start.
 
 Messages are raw bytes over one pipe per worker, one round trip a step: the parent sends a
 command byte and the actions (int64 [k] or float32 [k, dim], already checked and normalised);
@@ -112,9 +113,7 @@ class ProcessVecEnv(VecEnv):
 
     def reset(self) -> TimeStep:
         self._check_open()
-        for conn in self._pool.conns:
-            self._send(conn, _RESET)
-        ts = self._timestep(self._gather())
+        ts = self._round_trip([_RESET] * self.workers)
         self._started = True
         return ts
 
@@ -123,8 +122,18 @@ class ProcessVecEnv(VecEnv):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         actions = check_actions(actions, self.num_envs, self.action_spec)
-        for conn, sl in zip(self._pool.conns, self._slices, strict=True):
-            self._send(conn, _STEP + actions[sl].tobytes())
+        return self._round_trip([_STEP + actions[sl].tobytes() for sl in self._slices])
+
+    def _round_trip(self, messages: list[bytes]) -> TimeStep:
+        """Sends each worker its message, then gathers every answer. Anything raised in between
+        (an interrupt after some workers got their command) leaves the pipes out of step, so
+        the env is closed before it propagates."""
+        try:
+            for conn, message in zip(self._pool.conns, messages, strict=True):
+                self._send(conn, message)
+        except BaseException:
+            self.close()
+            raise
         return self._timestep(self._gather())
 
     def close(self) -> None:
