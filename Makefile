@@ -32,9 +32,9 @@ system-deps:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(APT_PACKAGES) >/dev/null; \
 	else echo "warning: libEGL not found; install $(APT_PACKAGES) for dmc:* environments" >&2; fi
 
-# Two workers: most tests are bound by XLA compilation, which is single-threaded. Each worker
-# takes one test (or one xdist_group) at a time, longest first (tests/conftest.py), and the tests
-# that share a compiled agent run in one group. `test-all` adds the tests marked `extra` (kept
+# Two workers: most tests are bound by XLA compilation, which is single-threaded. Tests (and
+# xdist_groups) are handed out a few at a time in order, longest first (tests/conftest.py), and
+# the tests that share a compiled agent run in one group. `test-all` adds the tests marked `extra` (kept
 # out of `test` for time).
 PYTEST_WORKERS := -n 2 --dist loadgroup --no-loadscope-reorder
 

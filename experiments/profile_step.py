@@ -83,7 +83,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--compile-only", action="store_true",
                    help="compile and exit: fills the persistent compilation cache (set "
                         "JAX_COMPILATION_CACHE_DIR) so that several variants can be compiled "
-                        "at once and then timed one after the other")
+                        "at once and then timed one after the other (on a GPU, run those "
+                        "processes with XLA_PYTHON_CLIENT_PREALLOCATE=false)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     if min(args.timed, args.steps, args.top, args.depth) < 1:
@@ -118,9 +119,10 @@ def direction(op_name: str) -> str:
 
 def kind(kernel: str) -> str:
     """The kind of a kernel, by its name; cuDNN's convolutions are implicit GEMMs, so their
-    markers are looked for first."""
-    k = kernel.lower()
-    if any(s in k for s in ("conv", "cudnn", "implicit", "dgrad", "wgrad", "fprop")):
+    markers are looked for before the GEMMs' ("convert" fusions are dtype casts)."""
+    k = kernel.lower().replace("convert", "")
+    if any(s in k for s in ("convolution", "conv_", "convolve", "implicit", "dgrad", "wgrad",
+                            "fprop")):
         return "convolution"
     if any(s in k for s in ("gemm", "xmma", "cutlass", "matmul", "dot")):
         return "matmul"
@@ -277,8 +279,6 @@ def main(argv: list[str] | None = None) -> int:
     if not events:
         print("warning: the trace has no device events of the step's module; "
               "its planes and lines are listed under `planes`", file=sys.stderr)
-        events = [{"kernel": "", "op": "", "start_ns": 0.0, "duration_ns": 0.0, "line": "",
-                   "plane": ""}]
     kernel_ns = sum(e["duration_ns"] for e in events)
     result: dict[str, Any] = {
         "device": device.device_kind,

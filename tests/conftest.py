@@ -45,8 +45,8 @@ def xdist_group(item) -> str | None:
 
 def pytest_collection_modifyitems(config, items):
     """Longest first, so that with several workers none of them starts a long test last (make
-    test schedules one test, or one `xdist_group`, at a time: --dist loadgroup). A group counts
-    as long as its tests together, and its tests run in order of their own cost."""
+    test hands out tests and `xdist_group`s a few at a time in this order: --dist loadgroup). A
+    group counts as long as its tests together, and its tests run in order of their own cost."""
     group_cost: dict[str, float] = {}
     for item in items:
         if (group := xdist_group(item)) is not None:

@@ -48,6 +48,10 @@ def test_bench_quick_writes_its_json(tmp_path):
     assert result["env_steps_per_s"]["atari:pong"] > 0
     assert result["env_steps_per_s"]["dmc:walker_run"] is None  # --quick skips DMC
     assert "skipped" in result["env_errors"]["dmc:walker_run"]
+    eval_env = result["eval_env"]  # 16 Pong envs in worker processes, and in one process
+    assert eval_env["error"] is None, eval_env["error"]
+    assert eval_env["workers"] >= 1
+    assert eval_env["agent_steps_per_s"] > 0 and eval_env["loop_agent_steps_per_s"] > 0
     peak = result["peak_memory_gb"]
     assert peak is None if result["backend"] == "cpu" else peak > 0
     assert result["projection_100k"]["assumptions"]["episode_agent_steps"] > 0

@@ -57,7 +57,10 @@ def test_policy_sample_is_policy_from_noise(mode, discrete):
     noise = dists.policy_noise(key, (5,), dim, discrete)
     assert noise.shape == (5, dim)
     np.testing.assert_allclose(action, dists.policy_from_noise(out, noise, discrete), atol=1e-6)
-    if not discrete:  # mean + std * standard normal noise
+    if discrete:  # the categorical sample of the logits, one-hot
+        np.testing.assert_allclose(action, jax.nn.one_hot(jax.random.categorical(key, out), dim),
+                                   atol=1e-6)
+    else:  # mean + std * standard normal noise
         mean, std = np.tanh(out[:, :dim]), 0.9 / (1 + np.exp(-(out[:, dim:] + 2))) + 0.1
         np.testing.assert_allclose(action, mean + std * np.asarray(noise), rtol=1e-5,
                                    atol=1e-6)

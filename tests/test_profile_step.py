@@ -45,9 +45,15 @@ def test_scope_part_direction():
     ("sm90_xmma_gemm_bf16bf16_bf16f32", "matmul"), ("cutlass_80_tensorop_s1688gemm", "matmul"),
     ("sm90_xmma_fprop_implicit_gemm_bf16", "convolution"),
     ("cutlass_convolution_dgrad", "convolution"), ("convolve_common_engine", "convolution"),
-    ("Memcpy DtoD", "copy"), ("loop_add_fusion", "other")])
+    ("Memcpy DtoD", "copy"), ("loop_add_fusion", "other"), ("loop_convert_fusion", "other"),
+    ("input_convert_reduce_fusion", "other")])
 def test_kind(kernel, kind):
     assert profile_step.kind(kernel) == kind
+
+
+def test_summarise_of_no_events_is_empty():
+    out = profile_step.summarise([], {}, steps=3, depth=2, top=5)
+    assert out["by_part"] == {} and out["top_ops"] == []
 
 
 def test_busy_time_is_the_union_of_intervals():

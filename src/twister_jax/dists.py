@@ -14,7 +14,7 @@ def sample_onehot(key: jax.Array, logits: jnp.ndarray) -> jnp.ndarray:
     """One-hot sample over the last axis with straight-through gradients.
 
     The forward value is the one-hot sample; the gradient is that of softmax(logits). Draws the
-    same sample as `jax.random.categorical(key, logits)`.
+    same sample as `jax.random.categorical(key, logits.astype(float32))`.
     """
     return onehot_from_gumbel(logits, jax.random.gumbel(key, logits.shape, jnp.float32))
 
