@@ -9,8 +9,6 @@ import shutil
 import pytest
 from test_train import (
     TINY_STEPS,
-    cache_dir,
-    compilation_cache,
     error_line,
     run_cli,
     snapshot,
@@ -25,12 +23,6 @@ from twister_jax.train import config_to_dict
 pytestmark = pytest.mark.xdist_group("catch-runs")  # with test_train.py's tiny run
 
 
-@pytest.fixture(scope="module", autouse=True)
-def jax_compilation_cache(tmp_path_factory):
-    with compilation_cache(cache_dir(tmp_path_factory)) as path:
-        yield path
-
-
 @pytest.fixture
 def logdir(tmp_path_factory, tmp_path):
     """A copy of the session's tiny run, so that evaluations write into a directory of their own."""
@@ -39,9 +31,9 @@ def logdir(tmp_path_factory, tmp_path):
     return copy
 
 
-def test_cli_evaluates_the_latest_checkpoint(logdir, jax_compilation_cache):
+def test_cli_evaluates_the_latest_checkpoint(logdir, session_compilation_cache):
     proc = run_cli("evaluate", ["--logdir", str(logdir), "--episodes", "3", "--envs", "1"],
-                   jax_compilation_cache)
+                   session_compilation_cache)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
     result = json.loads((logdir / "evaluate.json").read_text())
@@ -126,8 +118,8 @@ def test_bad_input_is_refused_untouched(logdir, capsys, damage, args, expected):
     assert snapshot(logdir) == before
 
 
-def test_cli_refuses_with_exit_code_2(tmp_path, jax_compilation_cache):
-    proc = run_cli("evaluate", ["--logdir", str(tmp_path / "nowhere")], jax_compilation_cache)
+def test_cli_refuses_with_exit_code_2(tmp_path, session_compilation_cache):
+    proc = run_cli("evaluate", ["--logdir", str(tmp_path / "nowhere")], session_compilation_cache)
     assert proc.returncode == 2 and proc.stdout == ""
     assert "no run directory" in error_line(proc.stderr)
 

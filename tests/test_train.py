@@ -8,7 +8,6 @@ is under test (the command line, exit codes, SIGKILL).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
@@ -22,7 +21,6 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from jax.experimental.compilation_cache import compilation_cache as jax_cache
 
 from twister_jax import train
 from twister_jax.agent import make_agent
@@ -52,29 +50,8 @@ def tiny_args(**overrides) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Shared by test_evaluate.py: the compilation cache, the CLI and the tiny run.
-
-
-def cache_dir(tmp_path_factory) -> Path:
-    """The session's compilation cache, shared by the workers of a parallel run (pytest -n)."""
-    base = tmp_path_factory.getbasetemp()
-    return (base.parent if "PYTEST_XDIST_WORKER" in os.environ else base) / "jax-cache"
-
-
-@contextlib.contextmanager
-def compilation_cache(path: Path):
-    """Compiled programs go to `path` and come back from it, in process and in subprocesses."""
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
-    old = {name: getattr(jax.config, name) for name in names}
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-    jax_cache.reset_cache()  # re-read the config at the next compilation
-    try:
-        yield path
-    finally:
-        for name, value in old.items():
-            jax.config.update(name, value)
-        jax_cache.reset_cache()
+# Shared by test_evaluate.py: the CLI and the tiny run (the compilation cache is the
+# session's, see conftest.py).
 
 
 def run_cli(module: str, args: list[str], cache: Path,
@@ -131,12 +108,6 @@ def assert_finite(tree) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module", autouse=True)
-def jax_compilation_cache(tmp_path_factory):
-    with compilation_cache(cache_dir(tmp_path_factory)) as path:
-        yield path
 
 
 @pytest.fixture(scope="module")
@@ -199,13 +170,13 @@ def test_tiny_run_writes_its_logs(trained):
     # One DMC episode is 500 agent steps at ~25 ms a rendered frame here: one episode, one env.
     ("dmc:walker_run", []),
 ])
-def test_smoke_cli(tmp_path, jax_compilation_cache, env, extra):
+def test_smoke_cli(tmp_path, session_compilation_cache, env, extra):
     """The README's smoke command, with a short evaluation, writes the README's run layout."""
     logdir = tmp_path / "run"
     args = ["--env", env, "--preset", "debug", "--steps", "300", "--logdir", str(logdir),
             "--updates-per-step", "0.1", "--eval-every", "0", "--final-eval-episodes", "1",
             "--eval-envs", "1", *extra]
-    proc = run_cli("train", args, jax_compilation_cache)
+    proc = run_cli("train", args, session_compilation_cache)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
 
@@ -242,7 +213,7 @@ def writing(ckpt_dir: Path) -> bool:
 
 @CATCH_RUNS
 @pytest.mark.slow(seconds=45)
-def test_resume_after_sigkill(tmp_path, jax_compilation_cache):
+def test_resume_after_sigkill(tmp_path, session_compilation_cache):
     """Killed after its first checkpoint (mid-write of the next one when the poll catches it),
     the same command resumes from the last complete checkpoint and finishes the budget."""
     logdir, steps = tmp_path / "run", 160
@@ -250,7 +221,7 @@ def test_resume_after_sigkill(tmp_path, jax_compilation_cache):
     ckpt_dir, stderr = logdir / "checkpoints", tmp_path / "stderr.txt"
     with open(stderr, "w") as err:
         proc = subprocess.Popen([sys.executable, "-m", "twister_jax.train", *args],
-                                env=cli_env(jax_compilation_cache), stdout=subprocess.DEVNULL,
+                                env=cli_env(session_compilation_cache), stdout=subprocess.DEVNULL,
                                 stderr=err)
     try:
         deadline = time.monotonic() + CLI_TIMEOUT
@@ -273,7 +244,7 @@ def test_resume_after_sigkill(tmp_path, jax_compilation_cache):
     assert step in (40, 80) and meta["counters"]["agent_steps"] == step
     assert_finite(state)
 
-    resumed = run_cli("train", args, jax_compilation_cache)
+    resumed = run_cli("train", args, session_compilation_cache)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "Traceback" not in resumed.stderr
     match = re.search(r"resuming .* at agent step (\d+)", resumed.stderr)
@@ -322,8 +293,8 @@ def test_bad_input_is_refused_untouched(tmp_path, trained, capsys, overrides, ex
     (["--env", "foo:bar"], "unknown environment 'foo:bar'"),
     (["--steps", "abc"], "--steps"),
 ], ids=["unknown family", "bad flag value"])
-def test_cli_refuses_with_exit_code_2(jax_compilation_cache, args, expected):
-    proc = run_cli("train", args, jax_compilation_cache)
+def test_cli_refuses_with_exit_code_2(session_compilation_cache, args, expected):
+    proc = run_cli("train", args, session_compilation_cache)
     assert proc.returncode == 2
     assert expected in error_line(proc.stderr)
 
