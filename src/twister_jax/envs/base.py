@@ -123,7 +123,7 @@ class LoopVecEnv(VecEnv):
     def step(self, actions: np.ndarray) -> TimeStep:
         if self._needs_reset is None:
             raise RuntimeError("call reset() before step()")
-        actions = self._check_actions(actions)
+        actions = check_actions(actions, self.num_envs, self.action_spec)
         n = self.num_envs
         reward = np.zeros(n, np.float32)
         is_first = np.zeros(n, bool)
@@ -145,9 +145,6 @@ class LoopVecEnv(VecEnv):
     def close(self) -> None:
         for env in self.envs:
             env.close()
-
-    def _check_actions(self, actions: np.ndarray) -> np.ndarray:
-        return check_actions(actions, self.num_envs, self.action_spec)
 
 
 def check_actions(actions: np.ndarray, num_envs: int, spec: ActionSpec) -> np.ndarray:
