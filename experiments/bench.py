@@ -461,13 +461,15 @@ def bench_training(agent_cfg: AgentConfig, args) -> dict[str, Any]:
 
 def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
                  pong_steps_per_s: float | None,
-                 eval_steps_per_s: float | None = None) -> dict[str, Any]:
+                 eval_steps_per_s: float | None = None,
+                 eval_workers: int | None = None) -> dict[str, Any]:
     """Minutes of an Atari 100k run of the atari100k schedule: prefill at the acting rate, the
     rest at the measured training rate, and the periodic and final greedy evaluations.
 
     eval_steps_per_s: the Pong rate of the evaluation envs as the preset runs them (eval_envs
     in env_workers processes); without it, an evaluation vector step costs eval_envs steps of
-    the single-env rate (the envs stepped one after the other)."""
+    the single-env rate (the envs stepped one after the other). eval_workers: the worker
+    processes that rate was measured with (default: the preset's env_workers)."""
     run = configs.atari100k()
     env_s = 1.0 / pong_steps_per_s if pong_steps_per_s else 0.0  # per agent step, one env
     if eval_steps_per_s:
@@ -486,7 +488,8 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
             "eval_envs": run.eval_envs, "eval_every": run.eval_every,
             "eval_episodes": run.eval_episodes, "final_eval_episodes": run.final_eval_episodes,
             "episode_agent_steps": PONG_EPISODE_STEPS,
-            "env_workers": run.env_workers, "eval_env_steps_per_s": eval_steps_per_s,
+            "env_workers": run.env_workers if eval_workers is None else eval_workers,
+            "eval_env_steps_per_s": eval_steps_per_s,
             "notes": "prefill steps cost policy_step_ms[1] + one Pong env step; every other "
                      "step costs 1 / agent_steps_per_s; an evaluation runs ceil(episodes / "
                      "eval_envs) episodes per sub-env, each of episode_agent_steps vector "
@@ -599,7 +602,8 @@ def main(argv: list[str] | None = None) -> int:
         if cache_dir:
             shutil.rmtree(cache_dir, ignore_errors=True)
     projection = project_100k(training["agent_steps_per_s"], learning["policy_step_ms"],
-                              rates.get("atari:pong"), eval_env["agent_steps_per_s"])
+                              rates.get("atari:pong"), eval_env["agent_steps_per_s"],
+                              eval_env["workers"])
     result = {
         "device": device.device_kind,
         "backend": jax.default_backend(),

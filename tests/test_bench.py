@@ -55,4 +55,5 @@ def test_bench_quick_writes_its_json(tmp_path):
     peak = result["peak_memory_gb"]
     assert peak is None if result["backend"] == "cpu" else peak > 0
     assert result["projection_100k"]["assumptions"]["episode_agent_steps"] > 0
+    assert result["projection_100k"]["assumptions"]["env_workers"] == eval_env["workers"]
     assert result["wm_forward_ms"] is None and result["imagine_forward_ms"] is None  # --quick
