@@ -152,6 +152,27 @@ def slow_to_close(seeds):
     return LoopVecEnv([SlowToClose(s) for s in seeds], ActionSpec(True, 3))
 
 
+class Hanging(CatchEnv):
+    def step(self, action: int) -> StepResult:
+        time.sleep(60)
+        return super().step(action)
+
+
+def hanging(seeds):
+    return LoopVecEnv([Hanging(s) for s in seeds], ActionSpec(True, 3))
+
+
+def test_a_worker_that_hangs_is_named_and_the_env_closed():
+    env = ProcessVecEnv(hanging, [1, 2], workers=2, close_timeout=0.5, step_timeout=1.0)
+    workers = pids(env)
+    env.reset()
+    start = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"env worker 0 .*sub-envs 0-0.* within 1 s"):
+        env.step(np.zeros(2, np.int64))
+    assert time.monotonic() - start < 10
+    assert env.closed and all(gone(pid) for pid in workers)
+
+
 def test_a_worker_exception_comes_back_with_its_traceback():
     env = ProcessVecEnv(exploding_envs, [7, 8], workers=1)
     workers = pids(env)

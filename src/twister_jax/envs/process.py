@@ -18,8 +18,10 @@ whole agent: about 4 s of CPU and 215 MB here), once at start.
 Messages are raw bytes over one pipe per worker, one round trip a step: the parent sends a
 command byte and the actions (int64 [k] or float32 [k, dim], already checked and normalised);
 the worker answers a status byte, then obs, reward and the three flags of its k sub-envs, or a
-traceback. A worker ignores SIGINT (the parent decides when it stops) and exits when its pipe
-closes, so it does not outlive a parent that was killed.
+traceback. A worker that does not answer a step within `step_timeout` (300 s) is taken as hung:
+the env closes and raises, instead of blocking the parent for ever. A worker ignores SIGINT (the
+parent decides when it stops) and exits when its pipe closes, so it does not outlive a parent
+that was killed.
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ from twister_jax.types import TimeStep
 
 START_METHOD = "spawn"
 CLOSE_TIMEOUT_S = 10.0  # how long close() waits for the workers before it terminates them
+START_TIMEOUT_S = 300.0  # how long the start waits for every worker to build its envs
+STEP_TIMEOUT_S = 300.0  # default of how long a reset or a step waits for a worker's answer
 
 # Command bytes (parent -> worker) and status bytes (worker -> parent).
 _RESET, _STEP, _CLOSE = b"r", b"s", b"c"
@@ -63,13 +67,18 @@ class ProcessVecEnv(VecEnv):
       seeds: one seed per sub-environment, N in all.
       workers: number of worker processes; min(workers, N) are started.
       close_timeout: seconds `close()` waits for the workers to exit before terminating them.
+      step_timeout: seconds `reset` and `step` wait for every worker's answer (None: for ever);
+        a worker that does not answer in time is taken as hung, and the env closes and raises
+        RuntimeError naming it.
 
     Raises:
-      RuntimeError: a worker failed to build its envs (the message holds its traceback).
+      RuntimeError: a worker failed to build its envs (the message holds its traceback) or did
+        not build them within START_TIMEOUT_S.
     """
 
     def __init__(self, make_loop: Callable[[Sequence[int]], VecEnv], seeds: Sequence[int],
-                 workers: int, close_timeout: float = CLOSE_TIMEOUT_S):
+                 workers: int, close_timeout: float = CLOSE_TIMEOUT_S,
+                 step_timeout: float | None = STEP_TIMEOUT_S):
         seeds = [int(s) for s in seeds]
         if not seeds:
             raise ValueError("ProcessVecEnv needs at least one sub-environment")
@@ -77,6 +86,7 @@ class ProcessVecEnv(VecEnv):
             raise ValueError(f"ProcessVecEnv needs at least one worker, got {workers}")
         self.num_envs = len(seeds)
         self._slices = split(self.num_envs, workers)
+        self._step_timeout = step_timeout
         self._pool = _Pool(close_timeout)
         self._close = weakref.finalize(self, self._pool.shutdown)  # on close, GC or exit
         self._started = False
@@ -92,7 +102,7 @@ class ProcessVecEnv(VecEnv):
                     proc.start()
                 finally:
                     child_end.close()  # now only the worker holds it: EOF here if it dies
-            specs = [pickle.loads(memoryview(m)[1:]) for m in self._gather()]
+            specs = [pickle.loads(memoryview(m)[1:]) for m in self._gather(START_TIMEOUT_S)]
             self._spec_known = True
         except BaseException:
             self.close()
@@ -134,7 +144,7 @@ class ProcessVecEnv(VecEnv):
         except BaseException:
             self.close()
             raise
-        return self._timestep(self._gather())
+        return self._timestep(self._gather(self._step_timeout))
 
     def close(self) -> None:
         """Stops and joins every worker (terminating those that do not exit in time);
@@ -151,14 +161,21 @@ class ProcessVecEnv(VecEnv):
         except OSError:  # the worker is gone; _gather reports it
             pass
 
-    def _gather(self) -> list[bytes]:
+    def _gather(self, timeout: float | None) -> list[bytes]:
         """Every worker's answer (status byte first); closes the env and raises RuntimeError
-        naming the first worker that failed, after reading all the answers."""
+        naming the first worker that failed, after reading all the answers (or at once for a
+        worker that does not answer within `timeout` seconds)."""
         messages, errors = [], []
+        deadline = None if timeout is None else time.monotonic() + timeout
         try:
             for i, (proc, conn) in enumerate(zip(self._pool.procs, self._pool.conns,
                                                  strict=True)):
                 try:
+                    if deadline is not None and not conn.poll(max(deadline - time.monotonic(),
+                                                                  0.0)):
+                        raise RuntimeError(
+                            f"env worker {i} (pid {proc.pid}, sub-envs {self._range(i)}) did "
+                            f"not answer within {timeout:g} s; the env is closed")
                     message = conn.recv_bytes()
                 except (EOFError, OSError):
                     proc.join(1.0)
@@ -174,7 +191,7 @@ class ProcessVecEnv(VecEnv):
                 else:
                     text = message[1:].decode(errors="replace")
                     errors.append(f"env worker {i} (sub-envs {self._range(i)}) raised:\n{text}")
-        except BaseException:  # e.g. KeyboardInterrupt: the pipes are out of step
+        except BaseException:  # a hung worker or a KeyboardInterrupt: the pipes are out of step
             self.close()
             raise
         if errors:
