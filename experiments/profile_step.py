@@ -46,7 +46,9 @@ from twister_jax.world_model import Posterior  # noqa: E402
 
 # Coarse parts of the train step, by the first matching substring of an instruction's name
 # stack (in this order). `imagination` is the rollout's scan; its actor, prior and TSSM calls
-# are matched by it before their modules are.
+# are matched by it before their modules are. The loss functions are named by the
+# `jax.named_scope` that each function of `twister_jax.losses` runs in; the actor-critic losses
+# come before the world model's, whose two-hot loss the critic's loss also calls.
 PARTS = (
     ("imagination", ("while/body/closed_call",)),
     ("augmentation", ("random_resized_crop",)),
@@ -57,7 +59,11 @@ PARTS = (
     ("wm heads", ("reward_head", "continue_head", "dynamics", "WorldModel.prior")),
     ("actor", ("Actor",)),
     ("critic", ("Critic",)),
-    ("returns", ("lambda_returns",)),
+    ("ac losses", ("reinforce_loss", "critic_loss")),
+    ("returns", ("lambda_returns", "discount_weights", "update_return_scale",
+                 "percentile_range", "normalized_advantage", "twohot_mean")),
+    ("wm losses", ("reconstruction_loss", "twohot_loss", "kl_loss", "kl_terms",
+                   "binary_cross_entropy")),
     ("random", ("_gumbel", "_uniform", "threefry", "categorical")),
 )
 # --part -> the name of its jitted function, which XLA's module name contains.

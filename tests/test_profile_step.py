@@ -6,7 +6,12 @@ from __future__ import annotations
 import pathlib
 import sys
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
+
+from twister_jax import losses
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
 import profile_step  # noqa: E402
@@ -39,6 +44,26 @@ def test_scope_part_direction():
     assert profile_step.part("jit(update)/while/body/closed_call/Actor/Dense_0") == "imagination"
     assert profile_step.part("jit(update)/add") == "other"
     assert profile_step.scope("", 3) == "(unnamed)"
+
+
+def test_loss_functions_are_named_in_the_compiled_hlo_and_mapped_to_their_parts():
+    """The losses' named scopes reach the HLO metadata that profiles are attributed by; the
+    critic's two-hot cross-entropy counts with the actor-critic losses, not the world model's."""
+    rng = np.random.default_rng(0)
+    bins = losses.symlog_bins(255)
+    logits = jnp.asarray(rng.normal(size=(4, 255)), jnp.float32)
+    target = jnp.asarray(rng.normal(size=(4,)), jnp.float32)
+
+    def step(logits, target):
+        return (losses.twohot_loss(logits, target, bins).sum()
+                + losses.critic_loss(logits, target, target, jnp.ones(4), bins).sum())
+
+    hlo = jax.jit(jax.grad(step)).lower(logits, target).compile().as_text()
+    ops = set(profile_step.hlo_op_names(hlo).values())
+    parts = {profile_step.part(op) for op in ops}
+    assert {"wm losses", "ac losses"} <= parts, ops
+    assert any("critic_loss" in op and "twohot_loss" in op for op in ops), ops  # nested
+    assert all(profile_step.part(op) == "ac losses" for op in ops if "critic_loss" in op)
 
 
 @pytest.mark.parametrize("kernel, kind", [

@@ -2,7 +2,9 @@
 
 Every function here is a stateless function of arrays, safe under `jax.jit`, `jax.vmap` and
 `jax.grad`. Inputs may be float32 or bfloat16; every loss is computed in float32. Arguments named
-`bins`, `num_bins`, `unimix`, `decay` and the scales are configuration values, not data.
+`bins`, `num_bins`, `unimix`, `decay` and the scales are configuration values, not data. Each
+function that computes on arrays runs in a `jax.named_scope` of its own name, so that a profile
+of a jitted step attributes its kernels to it.
 
 Shape conventions: `[...]` is any leading shape (usually `[B, T]` or `[H+1, B*T]`); categorical
 latents are `[..., L, C]` (32 latents of 32 classes); two-hot heads are `[..., K]` (255 bins).
@@ -11,7 +13,9 @@ Actor-critic arrays are time-major, `[H+1, ...]`, index 0 being the imagination 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 import chex
 import jax
@@ -19,6 +23,18 @@ import jax.numpy as jnp
 import numpy as np
 
 sg = jax.lax.stop_gradient
+_Fn = TypeVar("_Fn", bound=Callable)
+
+
+def _named(fn: _Fn) -> _Fn:
+    """`fn` run in a `jax.named_scope` of its name (metadata only: the computation is the same)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with jax.named_scope(fn.__name__):
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 def _f32(x: chex.Array) -> chex.Array:
@@ -29,12 +45,14 @@ def _f32(x: chex.Array) -> chex.Array:
 # Symlog and two-hot distributions (DreamerV3).
 
 
+@_named
 def symlog(x: chex.Array) -> chex.Array:
     """`symlog(x) = sign(x) log(1 + |x|)`, elementwise, in float32."""
     x = _f32(x)
     return jnp.sign(x) * jnp.log1p(jnp.abs(x))
 
 
+@_named
 def symexp(x: chex.Array) -> chex.Array:
     """`symexp(x) = sign(x) (exp(|x|) - 1)`, the inverse of `symlog`, elementwise, in float32."""
     x = _f32(x)
@@ -56,6 +74,7 @@ def symlog_bins(num_bins: int = 255, low: float = -20.0, high: float = 20.0) -> 
     return jnp.asarray(bins, dtype=jnp.float32)
 
 
+@_named
 def twohot(x: chex.Array, bins: chex.Array) -> chex.Array:
     """Two-hot encoding of `x` on increasing (not necessarily uniform) `bins`.
 
@@ -87,6 +106,7 @@ def twohot(x: chex.Array, bins: chex.Array) -> chex.Array:
     )  # (..., K)
 
 
+@_named
 def twohot_loss(logits: chex.Array, target: chex.Array, bins: chex.Array) -> chex.Array:
     """Symlog two-hot cross-entropy, `-sum_i twohot(symlog(sg(y)))_i log softmax(logits)_i`.
 
@@ -105,6 +125,7 @@ def twohot_loss(logits: chex.Array, target: chex.Array, bins: chex.Array) -> che
     return -jnp.sum(weights * jax.nn.log_softmax(_f32(logits), axis=-1), axis=-1)
 
 
+@_named
 def twohot_mean(logits: chex.Array, bins: chex.Array) -> chex.Array:
     """Decoded value of a two-hot head, `symexp(sum_i softmax(logits)_i b_i)`.
 
@@ -139,6 +160,7 @@ def twohot_mean(logits: chex.Array, bins: chex.Array) -> chex.Array:
 # Categorical latents and the world-model losses.
 
 
+@_named
 def unimix_logits(logits: chex.Array, unimix: float = 0.01) -> chex.Array:
     """Logits of the uniform mixture `(1 - u) softmax(logits) + u / C` over the last axis.
 
@@ -154,6 +176,7 @@ def unimix_logits(logits: chex.Array, unimix: float = 0.01) -> chex.Array:
     return jnp.log(probs)
 
 
+@_named
 def categorical_kl(logits_p: chex.Array, logits_q: chex.Array) -> chex.Array:
     """`KL(p || q) = sum_{l, c} p_{lc} (log p_{lc} - log q_{lc})`, `[..., L, C]` -> `[...]`.
 
@@ -166,6 +189,7 @@ def categorical_kl(logits_p: chex.Array, logits_q: chex.Array) -> chex.Array:
     return jnp.sum(jnp.exp(log_p) * (log_p - log_q), axis=(-2, -1))
 
 
+@_named
 def kl_terms(post_logits: chex.Array, prior_logits: chex.Array) -> tuple[chex.Array, chex.Array]:
     """The raw dynamics and representation KLs (before free nats), each `[...]`.
 
@@ -181,6 +205,7 @@ def kl_terms(post_logits: chex.Array, prior_logits: chex.Array) -> tuple[chex.Ar
     return dyn_kl, rep_kl
 
 
+@_named
 def kl_loss(
     post_logits: chex.Array,
     prior_logits: chex.Array,
@@ -203,6 +228,7 @@ def kl_loss(
     return dyn_scale * jnp.maximum(free_nats, dyn_kl) + rep_scale * jnp.maximum(free_nats, rep_kl)
 
 
+@_named
 def binary_cross_entropy(logits: chex.Array, targets: chex.Array) -> chex.Array:
     """Elementwise `-(y log sigmoid(x) + (1 - y) log sigmoid(-x))`, targets stop-gradient.
 
@@ -214,6 +240,7 @@ def binary_cross_entropy(logits: chex.Array, targets: chex.Array) -> chex.Array:
     return jnp.maximum(x, 0.0) - x * y + jnp.log1p(jnp.exp(-jnp.abs(x)))
 
 
+@_named
 def reconstruction_loss(pred: chex.Array, target: chex.Array) -> chex.Array:
     """`sum_{h, w, c} (pred - sg(target))^2`, `[..., H, W, C]` -> `[...]` float32."""
     chex.assert_equal_shape([pred, target])
@@ -225,6 +252,7 @@ def reconstruction_loss(pred: chex.Array, target: chex.Array) -> chex.Array:
 # Imagined returns and their weights.
 
 
+@_named
 def lambda_returns(
     rewards: chex.Array,
     continues: chex.Array,
@@ -261,6 +289,7 @@ def lambda_returns(
     return returns  # (H, ...)
 
 
+@_named
 def discount_weights(continues: chex.Array, gamma: float) -> chex.Array:
     """Loss weights of imagined steps, `w_t = prod_{i <= t} (gamma c_i) / gamma`, stop-gradient.
 
@@ -280,6 +309,7 @@ def discount_weights(continues: chex.Array, gamma: float) -> chex.Array:
 # AC-CPC.
 
 
+@_named
 def infonce(queries: chex.Array, keys: chex.Array) -> tuple[chex.Array, chex.Array]:
     """InfoNCE with in-batch negatives and dot-product scores, in float32.
 
@@ -315,6 +345,7 @@ def cpc_weights(num_steps: int, decay: float | None = 0.75) -> chex.Array:
     return jnp.asarray(weights / weights.sum(), dtype=jnp.float32)
 
 
+@_named
 def ac_cpc_loss(
     predictions: Sequence[chex.Array],
     targets: Sequence[chex.Array],
@@ -356,12 +387,14 @@ def ac_cpc_loss(
 # Actor-critic (DreamerV3).
 
 
+@_named
 def percentile_range(x: chex.Array, low: float = 5.0, high: float = 95.0) -> chex.Array:
     """`P_high(x) - P_low(x)` over all elements (linear interpolation), scalar float32."""
     x = _f32(x).reshape(-1)
     return jnp.percentile(x, high) - jnp.percentile(x, low)
 
 
+@_named
 def update_return_scale(
     scale: chex.Array,
     returns: chex.Array,
@@ -382,6 +415,7 @@ def update_return_scale(
     return decay * _f32(scale) + (1.0 - decay) * percentile_range(sg(returns), low, high)
 
 
+@_named
 def normalized_advantage(returns: chex.Array, values: chex.Array, scale: chex.Array) -> chex.Array:
     """`A_t = sg((R_t - v_t) / max(1, S))`.
 
@@ -398,6 +432,7 @@ def normalized_advantage(returns: chex.Array, values: chex.Array, scale: chex.Ar
     return sg((_f32(returns) - _f32(values)) / jnp.maximum(1.0, _f32(scale)))
 
 
+@_named
 def reinforce_loss(
     log_prob: chex.Array,
     advantage: chex.Array,
@@ -419,6 +454,7 @@ def reinforce_loss(
     return jnp.mean(sg(_f32(weights)) * loss)
 
 
+@_named
 def critic_loss(
     logits: chex.Array,
     returns: chex.Array,
