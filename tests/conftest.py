@@ -57,18 +57,18 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session", autouse=True)
 def session_compilation_cache(tmp_path_factory):
     """One persistent compilation cache for every process of the session (the workers of a
-    parallel run and the subprocesses they start), so that a program or an op-by-op primitive
-    compiled by one of them is loaded by the others. Fresh each session, like CI's."""
+    parallel run and the subprocesses they start, through the same options' environment
+    variables), so that a program or an op-by-op primitive compiled by one of them is loaded by
+    the others. Fresh each session, like CI's."""
     base = tmp_path_factory.getbasetemp()
     path = (base.parent if "PYTEST_XDIST_WORKER" in os.environ else base) / "jax-cache"
     settings = {"jax_compilation_cache_dir": str(path),
                 "jax_persistent_cache_min_compile_time_secs": 0}
     old = {name: getattr(jax.config, name) for name in settings}
-    old_env = {name: os.environ.get(name) for name in CACHE_ENV}
+    old_env = {name.upper(): os.environ.get(name.upper()) for name in settings}
     for name, value in settings.items():
         jax.config.update(name, value)
-    os.environ.update({"JAX_COMPILATION_CACHE_DIR": str(path),
-                       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"})
+        os.environ[name.upper()] = str(value)
     jax_cache.reset_cache()  # re-read the config at the next compilation
     yield path
     for name, value in old.items():
@@ -79,9 +79,6 @@ def session_compilation_cache(tmp_path_factory):
         else:
             os.environ[name] = value
     jax_cache.reset_cache()
-
-
-CACHE_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
 
 
 @pytest.fixture
