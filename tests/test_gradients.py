@@ -60,7 +60,7 @@ def wm_grad_fn(cpc: bool):
 
     def module_norms(*args):  # the gradient's norm per top-level module, and in all
         g = jax.grad(fn)(*args)
-        return {"all": optax.global_norm(g), **{k: optax.global_norm(v) for k, v in g.items()}}
+        return {"all": optax.tree.norm(g), **{k: optax.tree.norm(v) for k, v in g.items()}}
 
     return jax.jit(module_norms)  # one compilation beats op-by-op dispatch
 
@@ -104,7 +104,7 @@ def test_actor_loss_moves_only_the_actor(discrete):
 
     def norms(*params):  # (actor, critic loss) x (wm, actor, critic params)
         jac = jax.jacrev(losses, argnums=(0, 1, 2))(*params)  # one compilation for both
-        return [[optax.global_norm(jax.tree_util.tree_map(lambda x, i=i: x[i], g)) for g in jac]
+        return [[optax.tree.norm(jax.tree_util.tree_map(lambda x, i=i: x[i], g)) for g in jac]
                 for i in range(2)]
 
     actor_loss, critic_loss = np.asarray(jax.jit(norms)(state.wm_params, state.actor_params,

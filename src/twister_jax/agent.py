@@ -95,7 +95,7 @@ class Agent:
             state.wm_params, batch, key, self.networks, self.config, self.discrete)
         updates, wm_opt_state = self.wm_opt.update(wm_grads, state.wm_opt_state, state.wm_params)
         wm_params = optax.apply_updates(state.wm_params, updates)
-        metrics["grad_norm/wm"] = optax.global_norm(wm_grads)
+        metrics["grad_norm/wm"] = optax.tree.norm(wm_grads)
         return state.replace(wm_params=wm_params, wm_opt_state=wm_opt_state), metrics, posterior
 
     def behaviour_update(self, state: TrainState, posterior, key: jax.Array):
@@ -117,8 +117,8 @@ class Agent:
         rate = cfg.ac.slow_critic_rate
         slow = jax.tree_util.tree_map(lambda s, c: s + rate * (c - s),
                                       state.slow_critic_params, critic_params)
-        metrics["grad_norm/actor"] = optax.global_norm(actor_grads)
-        metrics["grad_norm/critic"] = optax.global_norm(critic_grads)
+        metrics["grad_norm/actor"] = optax.tree.norm(actor_grads)
+        metrics["grad_norm/critic"] = optax.tree.norm(critic_grads)
         new_state = state.replace(
             actor_params=actor_params, critic_params=critic_params, slow_critic_params=slow,
             actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
