@@ -37,7 +37,6 @@ import os
 import pathlib
 import re
 import shlex
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -141,9 +140,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    own_cache = "JAX_COMPILATION_CACHE_DIR" not in os.environ
-    cache_dir = (tempfile.mkdtemp(prefix="ab-profile-cache-") if own_cache
-                 else os.environ["JAX_COMPILATION_CACHE_DIR"])
+    cache_dir = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if cache_dir:
+        return profile_variants(args, argv, out, cache_dir)
+    with tempfile.TemporaryDirectory(prefix="ab-profile-cache-") as cache_dir:
+        return profile_variants(args, argv, out, cache_dir)
+
+
+def profile_variants(args: argparse.Namespace, argv: list[str], out: pathlib.Path,
+                     cache_dir: str) -> int:
+    """The two phases and the summary, with every variant's processes on `cache_dir`."""
 
     def command(name: str, compile_only: bool) -> list[str]:
         tail = ["--compile-only"] if compile_only else ["--out", str(out / f"{name}.json")]
@@ -206,8 +212,6 @@ def main(argv: list[str] | None = None) -> int:
         "variants": rows,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    if own_cache:
-        shutil.rmtree(cache_dir, ignore_errors=True)
 
     print(f"\n{'variant':<16} {'step ms':>9} {'ratio':>7} {'busy ms':>9} {'kernels':>8}")
     for name, row in rows.items():
