@@ -13,9 +13,10 @@ from twister_jax.envs.atari import (
     ATARI100K_GAMES,
     ATARI100K_SCORES,
     AtariEnv,
+    atari_from_seeds,
     human_normalized_score,
-    make_atari,
 )
+from twister_jax.envs.base import sub_seeds
 
 
 def assert_pixels(ts, n):
@@ -29,7 +30,7 @@ def assert_pixels(ts, n):
 
 
 def test_atari_format_and_frame_skip():
-    env = make_atari("pong", num_envs=2, seed=0)
+    env = make_env("atari:pong", num_envs=2, seed=0)
     assert env.action_spec.discrete and env.action_spec.dim == 6  # Pong's minimal action set
     ts = env.reset()
     assert_pixels(ts, 2)
@@ -74,7 +75,7 @@ def exact_area_resize(frame: np.ndarray) -> np.ndarray:
 
 
 def test_atari_seeded():
-    a, b, c = (make_atari("breakout", 1, seed) for seed in (7, 7, 8))
+    a, b, c = (make_env("atari:breakout", 1, seed) for seed in (7, 7, 8))
     runs = []
     for env in (a, b, c):
         env.reset()
@@ -84,9 +85,10 @@ def test_atari_seeded():
 
 
 def test_atari_time_limit_is_a_truncation():
-    assert inspect.signature(make_atari).parameters["max_frames"].default == 108_000
+    assert inspect.signature(atari_from_seeds).parameters["max_frames"].default == 108_000
     assert inspect.signature(AtariEnv).parameters["max_frames"].default == 108_000
-    env = make_atari("pong", 1, seed=0, max_frames=102)  # not a multiple of 4: a short last step
+    # 102 frames, not a multiple of 4: a short last step.
+    env = atari_from_seeds("pong", sub_seeds(0, 1), max_frames=102)
     env.reset()
     noops = env.envs[0].frame_number  # one frame per no-op
     steps = 0
@@ -105,7 +107,7 @@ def test_atari_time_limit_is_a_truncation():
 
 def test_atari_life_loss_is_not_the_end():
     # Breakout with FIRE held: every served ball is missed; 5 lives go one after the other.
-    env = make_atari("breakout", 1, seed=0)
+    env = make_env("atari:breakout", 1, seed=0)
     env.reset()
     lives = [env.envs[0].lives]
     for _ in range(1000):
@@ -149,9 +151,7 @@ def test_dmc_format_and_action_repeat():
     # Importing twister_jax.envs (above) has set MUJOCO_GL before this first dm_control import.
     from dm_control import suite
 
-    from twister_jax.envs.dmc import make_dmc
-
-    env = make_dmc("walker_run", num_envs=2, seed=3)
+    env = make_env("dmc:walker_run", num_envs=2, seed=3)
     assert not env.action_spec.discrete and env.action_spec.dim == 6
     ts = env.reset()
     assert_pixels(ts, 2)
@@ -178,16 +178,14 @@ def test_dmc_format_and_action_repeat():
 
 
 def sub_seed(seed: int, i: int) -> int:
-    from twister_jax.envs.base import sub_seeds
-
     return sub_seeds(seed, i + 1)[i]
 
 
 def test_dmc_time_limit():
-    from twister_jax.envs.dmc import DMCEnv, make_dmc
+    from twister_jax.envs.dmc import DMCEnv
 
     assert inspect.signature(DMCEnv).parameters["max_frames"].default == 1000
-    env = make_dmc("cartpole_swingup", num_envs=1, seed=0)
+    env = make_env("dmc:cartpole_swingup", num_envs=1, seed=0)
     assert env.envs[0].camera == 0
     env.reset()
     action = np.zeros((1, 1), np.float32)

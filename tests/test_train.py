@@ -26,6 +26,7 @@ from twister_jax import train
 from twister_jax.agent import make_agent
 from twister_jax.checkpoint import Checkpointer
 from twister_jax.envs import catch as catch_lib
+from twister_jax.envs import make_env
 from twister_jax.logs import read_jsonl
 
 TINY = {
@@ -93,7 +94,7 @@ def error_line(stderr: str) -> str:
 def restore_latest(ckpt_dir: Path, args: list[str]):
     """(step, state, meta) of the latest checkpoint, restored read-only into the run's shapes."""
     cfg = train.parse_config(args)
-    agent = make_agent(cfg.agent, catch_lib.make_catch(1, 0).action_spec)
+    agent = make_agent(cfg.agent, make_env("builtin:catch", 1, 0).action_spec)
     target = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
     with Checkpointer(ckpt_dir, read_only=True) as ckpt:
         step = ckpt.latest_step()

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 from ale_py import Action, ALEInterface, LoggerMode, roms
 
-from twister_jax.envs.base import OBS_SHAPE, ActionSpec, LoopVecEnv, StepResult, sub_seeds
+from twister_jax.envs.base import OBS_SHAPE, ActionSpec, LoopVecEnv, StepResult
 
 ALEInterface.setLoggerMode(LoggerMode.Error)
 
@@ -202,12 +202,7 @@ class AtariEnv:
         self.ale = None
 
 
-def make_atari(game: str, num_envs: int, seed: int, max_frames: int = MAX_FRAMES) -> LoopVecEnv:
-    """N copies of one game with independent seeds; discrete actions (the minimal set)."""
-    return atari_from_seeds(game, sub_seeds(seed, num_envs), max_frames)
-
-
 def atari_from_seeds(game: str, seeds: Sequence[int], max_frames: int = MAX_FRAMES) -> LoopVecEnv:
-    """One copy of the game per seed (`make_atari` with the sub-seeds given)."""
+    """One copy of the game per seed; discrete actions (the minimal set)."""
     envs = [AtariEnv(game, s, max_frames) for s in seeds]
     return LoopVecEnv(envs, ActionSpec(discrete=True, dim=envs[0].num_actions))

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from twister_jax.envs.base import OBS_SHAPE, ActionSpec, LoopVecEnv, StepResult, sub_seeds
+from twister_jax.envs.base import OBS_SHAPE, ActionSpec, LoopVecEnv, StepResult
 
 ROWS = 4
 COLS = 4
@@ -68,12 +68,7 @@ class CatchEnv:
         pass
 
 
-def make_catch(num_envs: int, seed: int) -> LoopVecEnv:
-    """N games of catch with independent seeds; 3 discrete actions."""
-    return catch_from_seeds(sub_seeds(seed, num_envs))
-
-
 def catch_from_seeds(seeds: Sequence[int]) -> LoopVecEnv:
-    """One game of catch per seed (`make_catch` with the sub-seeds given)."""
+    """One game of catch per seed; 3 discrete actions."""
     envs = [CatchEnv(s) for s in seeds]
     return LoopVecEnv(envs, ActionSpec(discrete=True, dim=CatchEnv.num_actions))

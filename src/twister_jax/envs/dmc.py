@@ -22,7 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first import of dm
 import numpy as np  # noqa: E402
 from dm_control import suite  # noqa: E402
 
-from twister_jax.envs.base import OBS_SHAPE, ActionSpec, LoopVecEnv, StepResult, sub_seeds  # noqa: E402
+from twister_jax.envs.base import OBS_SHAPE, ActionSpec, LoopVecEnv, StepResult  # noqa: E402
 
 ACTION_REPEAT = 2
 MAX_FRAMES = 1000
@@ -89,12 +89,7 @@ class DMCEnv:
         return self.env.physics.render(height=h, width=w, camera_id=self.camera)
 
 
-def make_dmc(name: str, num_envs: int, seed: int, max_frames: int = MAX_FRAMES) -> LoopVecEnv:
-    """N copies of one task with independent seeds; continuous actions in [-1, 1]."""
-    return dmc_from_seeds(name, sub_seeds(seed, num_envs), max_frames)
-
-
 def dmc_from_seeds(name: str, seeds: Sequence[int], max_frames: int = MAX_FRAMES) -> LoopVecEnv:
-    """One copy of the task per seed (`make_dmc` with the sub-seeds given)."""
+    """One copy of the task per seed; continuous actions in [-1, 1]."""
     envs = [DMCEnv(name, s, max_frames) for s in seeds]
     return LoopVecEnv(envs, ActionSpec(discrete=False, dim=envs[0].action_dim))
