@@ -11,11 +11,12 @@ batch (as in `bench.py`): first `--timed` steps without the profiler (their medi
 `step_ms`), then `--steps` steps under `jax.profiler.trace`. Every device event of the traced
 steps that names an HLO instruction is kept, and each instruction is mapped to the JAX name
 stack of its metadata (`op_name` in the compiled HLO), so that a kernel is attributed to the
-module and the differentiation pass that made it. The JSON has, per traced step: the wall time,
-the device's busy time (the union of its kernel intervals) and the number of kernels; and the
-kernel time summed by scope (`by_scope`, the first components of the name stack), by coarse part
-(`by_part`, see `PARTS`), by kernel kind (`by_kind`: matmul, convolution, copy, other) and the
-`--top` costliest instructions.
+module and the differentiation pass that made it (a kernel of a command buffer, which XLA's GPU
+backend uses by default, by the fusion it is named after; see `instruction`). The JSON has, per
+traced step: the wall time, the device's busy time (the union of its kernel intervals) and the
+number of kernels; and the kernel time summed by scope (`by_scope`, the first components of the
+name stack), by coarse part (`by_part`, see `PARTS`), by kernel kind (`by_kind`: matmul,
+convolution, copy, other) and the `--top` costliest instructions.
 Impure (timers, profiler files): nothing here is meant to run under jit.
 """
 
@@ -190,6 +191,17 @@ def busy_ns(events: list[dict[str, Any]]) -> float:
     return total
 
 
+def instruction(ev: dict[str, Any], names: dict[str, str], by_kernel: dict[str, str]) -> str:
+    """The HLO instruction of a device event: its `hlo_op`, except for a kernel run inside a
+    command buffer (a CUDA graph: every kernel's `hlo_op` is the command buffer, which has no
+    metadata), whose instruction is the one the kernel is named after (XLA names a fusion's
+    kernel by the fusion, '.' and '-' written '_'; `by_kernel` maps those names back). Library
+    kernels (cuBLAS, cuDNN) of a command buffer keep its name."""
+    if ev["op"] in names:
+        return ev["op"]
+    return by_kernel.get(ev["kernel"], ev["op"])
+
+
 def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, depth: int,
               top: int) -> dict[str, Any]:
     """Kernel milliseconds per step, grouped several ways."""
@@ -202,16 +214,18 @@ def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, d
     ops: collections.Counter = collections.Counter()
     counts: collections.Counter = collections.Counter()
     kernels: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    by_kernel = {re.sub(r"[.\-]", "_", name): name for name in names}
     for ev in events:
-        op_name = names.get(ev["op"], "")
+        op = instruction(ev, names, by_kernel)
+        op_name = names.get(op, "")
         d = ev["duration_ns"]
         groups["by_scope"][f"{direction(op_name)}: {scope(op_name, depth)}"] += d
         groups["by_part"][f"{part(op_name)} ({direction(op_name)})"] += d
         groups["by_kind"][kind(ev["kernel"])] += d
         groups["by_direction"][direction(op_name)] += d
-        ops[ev["op"]] += d
-        counts[ev["op"]] += 1
-        kernels[ev["op"]][ev["kernel"]] += 1
+        ops[op] += d
+        counts[op] += 1
+        kernels[op][ev["kernel"]] += 1
     out: dict[str, Any] = {
         name: {k: round(per_step_ms(v), 4) for k, v in counter.most_common()}
         for name, counter in groups.items()}

@@ -102,3 +102,17 @@ def test_summarise_per_step_and_grouped():
     assert out["by_direction"] == {"forward": 2.0, "backward": 1.5}
     assert [op["op"] for op in out["top_ops"]] == ["fusion.12", "custom-call.3"]
     assert out["top_ops"][1]["launches_per_step"] == 1.0
+
+
+def test_kernels_of_a_command_buffer_are_attributed_to_the_fusions_they_are_named_after():
+    # On a GPU every kernel of a command buffer names it as its hlo_op; a fusion's kernel is
+    # named after the fusion ("fusion.12" -> "fusion_12"), a library kernel is not.
+    names = profile_step.hlo_op_names(HLO)
+    events = [
+        {"kernel": "fusion_12", "op": "command_buffer_7", "duration_ns": 3e6},
+        {"kernel": "sm90_xmma_gemm", "op": "command_buffer_7", "duration_ns": 1e6},
+    ]
+    out = profile_step.summarise(events, names, steps=1, depth=2, top=5)
+    assert out["by_part"] == {"decoder (backward)": 3.0, "other (forward)": 1.0}
+    assert [(op["op"], op["ms_per_step"]) for op in out["top_ops"]] == [
+        ("fusion.12", 3.0), ("command_buffer_7", 1.0)]
