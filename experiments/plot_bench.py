@@ -1,12 +1,15 @@
-"""One grouped bar chart of the step times in one or more `bench.py` JSON files.
+"""One grouped bar chart of the step times in `bench.py` or `profile_step.py` JSON files.
 
     python experiments/plot_bench.py experiments/results/a.json experiments/results/b.json \
         --out experiments/results/bench.png
 
-One group of bars per timing (train step, its world-model and actor-critic parts, the two forward
-passes, one env's policy step), one bar per JSON file, labelled by its dtype. The title names the
-device(s) of the files. Needs matplotlib (any recent version, Agg backend), imported in `main` so
-that nothing else in the repository depends on it.
+One bar per JSON file, one group of bars per timing. For `bench.py` files: the train step, its
+world-model and actor-critic parts, the two forward passes and one env's policy step, each bar
+labelled by its dtype. For `profile_step.py` files (as `ab_profile.py` writes them, one per
+variant): the untimed and traced step, the device's busy and idle time and the kernel time by
+kind, each bar labelled by its file name (the variant). All files must be of one kind. The title
+names the device(s) of the files. Needs matplotlib (any recent version, Agg backend), imported in
+`main` so that nothing else in the repository depends on it.
 """
 
 from __future__ import annotations
@@ -26,17 +29,33 @@ TIMINGS = (
     ("imagine_forward", lambda r: r.get("imagine_forward_ms")),
     ("policy_step x1", lambda r: (r.get("policy_step_ms") or {}).get("1")),
 )
+PROFILE_TIMINGS = (
+    ("step", lambda r: r.get("step_ms")),
+    ("traced step", lambda r: r.get("traced_wall_ms")),
+    ("device busy", lambda r: r.get("busy_ms_per_step")),
+    ("idle", lambda r: r["traced_wall_ms"] - r["busy_ms_per_step"]),
+    *((f"{kind} kernels", lambda r, kind=kind: r["by_kind"].get(kind))
+      for kind in ("matmul", "convolution", "copy", "other")),
+)
+
+
+def is_profile(result: dict[str, Any]) -> bool:
+    """A `profile_step.py` result (it has per-kind kernel times), not a `bench.py` one."""
+    return "by_kind" in result
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("results", nargs="+", help="bench.py JSON files")
+    p.add_argument("results", nargs="+", help="bench.py or profile_step.py JSON files")
     p.add_argument("--out", default="bench.png", help="PNG path (default bench.png)")
     return p.parse_args(argv)
 
 
 def label(result: dict[str, Any], path: pathlib.Path, labels: list[str]) -> str:
-    """The result's dtype, with the file name added when two files share one."""
+    """A profile's file name; a benchmark's dtype, with the file name added when two files share
+    one."""
+    if is_profile(result):
+        return path.stem
     name = str(result.get("dtype") or path.stem)
     return name if name not in labels else f"{name} ({path.stem})"
 
@@ -50,6 +69,12 @@ def main(argv: list[str] | None = None) -> int:
 
     paths = [pathlib.Path(p) for p in args.results]
     results = [json.loads(p.read_text()) for p in paths]
+    profiles = {is_profile(r) for r in results}
+    if len(profiles) > 1:
+        print("give either bench.py or profile_step.py JSON files, not both", file=sys.stderr)
+        return 2
+    profile = profiles.pop()
+    timings = PROFILE_TIMINGS if profile else TIMINGS
     labels: list[str] = []
     for result, path in zip(results, paths, strict=True):
         labels.append(label(result, path, labels))
@@ -57,10 +82,10 @@ def main(argv: list[str] | None = None) -> int:
 
     n = len(results)
     width = 0.8 / n
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(TIMINGS)), 4.5))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(timings)), 4.5))
     for i, (result, name) in enumerate(zip(results, labels, strict=True)):
-        values = [get(result) for _, get in TIMINGS]
-        xs = [j + (i - (n - 1) / 2) * width for j in range(len(TIMINGS))]
+        values = [get(result) for _, get in timings]
+        xs = [j + (i - (n - 1) / 2) * width for j in range(len(timings))]
         heights = [v if v is not None else 0.0 for v in values]
         bars = ax.bar(xs, heights, width, label=name)
         for bar, value in zip(bars, values, strict=True):
@@ -68,11 +93,17 @@ def main(argv: list[str] | None = None) -> int:
             ax.annotate(text, (bar.get_x() + bar.get_width() / 2, bar.get_height()),
                         xytext=(0, 2), textcoords="offset points", ha="center", va="bottom",
                         fontsize=7)
-    ax.set_xticks(list(range(len(TIMINGS))))
-    ax.set_xticklabels([name for name, _ in TIMINGS], rotation=15)
-    ax.set_ylabel("median ms")
-    ax.set_title("bench.py step times on " + ", ".join(devices))
-    ax.legend(title="compute dtype")
+    ax.set_xticks(list(range(len(timings))))
+    ax.set_xticklabels([name for name, _ in timings], rotation=15)
+    if profile:
+        parts = sorted({f"{r.get('part')} step, {r.get('dtype')}" for r in results})
+        ax.set_ylabel("ms per step (step: median; the rest: traced)")
+        ax.set_title(f"profile_step.py ({'; '.join(parts)}) on " + ", ".join(devices))
+        ax.legend(title="variant")
+    else:
+        ax.set_ylabel("median ms")
+        ax.set_title("bench.py step times on " + ", ".join(devices))
+        ax.legend(title="compute dtype")
     ax.margins(y=0.12)
     fig.tight_layout()
     out = pathlib.Path(args.out)
