@@ -58,9 +58,14 @@ def wm_grad_fn(cpc: bool):
         return world_model_loss(params, batch, jax.random.PRNGKey(1), agent.networks, config,
                                 agent.discrete)[0]
 
-    def module_norms(*args):  # the gradient's norm per top-level module, and in all
+    def module_norms(*args):  # the gradient's norm per top-level module, per CPC head, in all
         g = jax.grad(fn)(*args)
-        return {"all": optax.tree.norm(g), **{k: optax.tree.norm(v) for k, v in g.items()}}
+        norms = {"all": optax.tree.norm(g), **{k: optax.tree.norm(v) for k, v in g.items()}}
+        for kind in ("cpc_predictors", "cpc_representations"):
+            for k in range(agent.config.model.cpc_steps):  # head k's parameters end in _k
+                head = [v for name, v in g[kind].items() if name.rsplit("_", 1)[1] == str(k)]
+                norms[f"{kind}_{k}"] = optax.tree.norm(head)
+        return norms
 
     return jax.jit(module_norms)  # one compilation beats op-by-op dispatch
 

@@ -344,6 +344,34 @@ def test_infonce(variant):
     assert loss_bf16.dtype == jnp.float32
 
 
+@VARIANTS
+def test_infonce_mask(variant):
+    """Masked InfoNCE is the InfoNCE of the valid rows, with invalid rows 0."""
+    rng = _rng(20)
+    q, k = rng.normal(size=(2, 12, 4)).astype(np.float32)
+    k = k + q
+    valid = rng.random(12) < 0.6
+    valid[[0, 5]] = True, False
+    loss, acc = variant(losses.infonce)(q, k, valid)
+    want_loss, want_acc = np_infonce(q[valid], k[valid])
+    assert 0 < want_acc.mean() < 1
+    np.testing.assert_allclose(loss[valid], want_loss, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(acc[valid], want_acc)
+    np.testing.assert_array_equal(loss[~valid], 0.0)
+    np.testing.assert_array_equal(acc[~valid], 0.0)
+    # An invalid row's key is no negative: scaling it up changes nothing.
+    big = k.copy()
+    big[~valid] *= 1e3
+    np.testing.assert_allclose(variant(losses.infonce)(q, big, valid)[0], loss, rtol=1e-6)
+    # All valid is no mask; none valid is all zeros, with a finite (zero) gradient.
+    np.testing.assert_allclose(variant(losses.infonce)(q, k, np.ones(12, bool))[0],
+                               variant(losses.infonce)(q, k)[0], rtol=1e-6)
+    none = np.zeros(12, bool)
+    np.testing.assert_array_equal(variant(losses.infonce)(q, k, none)[0], 0.0)
+    g = jax.grad(lambda a: losses.infonce(a, k, none)[0].sum())(q)
+    np.testing.assert_array_equal(g, 0.0)
+
+
 def test_infonce_gradients_to_both_sides():
     q, k = _rng(14).normal(size=(2, 12, 4)).astype(np.float32)
     mean_loss = jax.jit(lambda a, b: losses.infonce(a, b)[0].mean())
@@ -375,8 +403,15 @@ def test_ac_cpc_loss(variant, decay):
     batch, time, dim, steps = 2, 6, 4, 3
     preds = [rng.normal(size=(batch, time - k, dim)).astype(np.float32) for k in range(steps)]
     targets = [rng.normal(size=(batch, time - k, dim)).astype(np.float32) for k in range(steps)]
+    # The stacked [K, B, T, D] form: step k valid for t < T-k, large random padding after, so
+    # that padding taking any part changes the loss.
+    stacked_preds, stacked_targets = 10 * rng.normal(size=(2, steps, batch, time, dim))
+    for k in range(steps):
+        stacked_preds[k, :, : time - k] = preds[k]
+        stacked_targets[k, :, : time - k] = targets[k]
     weights = losses.cpc_weights(steps, decay)
-    loss, metrics = variant(losses.ac_cpc_loss)(preds, targets, weights)
+    loss, metrics = variant(losses.ac_cpc_loss)(stacked_preds.astype(np.float32),
+                                                stacked_targets.astype(np.float32), weights)
     per_k = [
         np_infonce(p.reshape(-1, dim), t.reshape(-1, dim))
         for p, t in zip(preds, targets, strict=True)
@@ -389,6 +424,25 @@ def test_ac_cpc_loss(variant, decay):
     np.testing.assert_allclose(metrics["cpc_accuracy"], want_acc, rtol=1e-6)
     np.testing.assert_allclose(loss, (np_w * want_loss).sum(), rtol=1e-5)
     assert metrics["cpc_loss"].shape == (steps,) and loss.shape == ()
+    # No gradient reaches the padding.
+    g_p, g_t = jax.grad(lambda p, t: losses.ac_cpc_loss(p, t, weights)[0], (0, 1))(
+        stacked_preds.astype(np.float32), stacked_targets.astype(np.float32))
+    for k in range(steps):
+        for g in (g_p, g_t):
+            assert np.abs(g[k, :, : time - k]).max() > 0
+            np.testing.assert_array_equal(g[k, :, time - k :], 0.0)
+
+
+def test_ac_cpc_loss_checks_its_shapes():
+    x = np.zeros((3, 2, 5, 4), np.float32)
+    with pytest.raises(ValueError, match="3 prediction steps and 2 weights"):
+        losses.ac_cpc_loss(x, x, losses.cpc_weights(2))
+    short = np.zeros((3, 2, 2, 4), np.float32)
+    with pytest.raises(ValueError, match="need T >= K"):
+        losses.ac_cpc_loss(short, short, losses.cpc_weights(3))
+    with pytest.raises(AssertionError):
+        losses.ac_cpc_loss(x, x[:, :, :4], losses.cpc_weights(3))
+    losses.ac_cpc_loss(x[:, :, :3], x[:, :, :3], losses.cpc_weights(3))  # T = K is enough
 
 
 # ---------------------------------------------------------------------------------------------

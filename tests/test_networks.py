@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 from conftest import random_batch
 
+from twister_jax import losses
 from twister_jax.agent import make_agent
 from twister_jax.config import AgentConfig, debug_agent
 from twister_jax.envs.base import ActionSpec
 from twister_jax.info import component_counts, count
-from twister_jax.networks import WorldModel
+from twister_jax.networks import WorldModel, make_networks
 from twister_jax.world_model import flat
 
 
@@ -47,9 +48,8 @@ def test_output_shapes(discrete):
     np.testing.assert_array_equal(reward, 0.0)  # zero-initialised output layer
     chex.assert_shape(apply(WorldModel.cont, feat), (B, T))
     preds, targets = apply(WorldModel.cpc, feat, a, z)
-    assert len(preds) == len(targets) == c.cpc_steps
-    for k, (p, q) in enumerate(zip(preds, targets, strict=True)):
-        chex.assert_shape([p, q], (B, T - k, c.cpc_units))
+    chex.assert_shape([preds, targets], (c.cpc_steps, B, T, c.cpc_units))
+    chex.assert_type([preds, targets], jnp.float32)
     out = agent.networks.actor.apply({"params": state.actor_params}, feat)
     chex.assert_shape(out, (B, T, A if discrete else 2 * A))
     value = agent.networks.critic.apply({"params": state.critic_params}, feat)
@@ -65,6 +65,96 @@ def test_output_shapes(discrete):
         np.testing.assert_array_equal(action.sum(-1), 1.0)
     else:
         assert bool(jnp.isfinite(action).all())
+
+
+def cpc_setup(cpc_actions: bool, A: int = 4, B: int = 3, T: int = 9):
+    """The debug world model's AC-CPC heads, their parameters and random inputs."""
+    c = debug_agent().model
+    wm = make_networks(c, A, True, cpc_actions).world_model
+    rng = np.random.default_rng(0)
+    feat = rng.normal(size=(B, T, c.feat_dim)).astype(np.float32)
+    actions = np.eye(A, dtype=np.float32)[rng.integers(0, A, (B, T))]
+    z_aug = rng.normal(size=(B, T, c.num_latents * c.num_classes)).astype(np.float32)
+    params = wm.init(jax.random.PRNGKey(0), feat, actions, z_aug, method=WorldModel.cpc)["params"]
+    return wm, params, (feat, actions, z_aug)
+
+
+@pytest.mark.parametrize("cpc_actions", [True, False])
+def test_cpc_head_parameters(cpc_actions):
+    """Head k of each kind is Dense(in_k -> U) -> Dense(U -> U), initialised as nn.Dense is:
+    LeCun-normal kernels (std 1 / sqrt(fan_in)) and zero biases, in_k = F + k A for the
+    action-conditioned predictors, F without actions and L*C for the representations."""
+    wm, params, (feat, actions, z_aug) = cpc_setup(cpc_actions)
+    c, A = wm.config, actions.shape[-1]
+    K, U = c.cpc_steps, c.cpc_units
+    in_dims = {"cpc_predictors": [feat.shape[-1] + (k * A if cpc_actions else 0) for k in range(K)],
+               "cpc_representations": [z_aug.shape[-1]] * K}
+    assert set(params) == set(in_dims)
+    for kind, dims in in_dims.items():
+        assert len(params[kind]) == 4 * K
+        for k, in_dim in enumerate(dims):
+            p = {name: np.asarray(params[kind][f"{name}_{k}"])
+                 for name in ("kernel1", "bias1", "kernel2", "bias2")}
+            assert p["kernel1"].shape == (in_dim, U) and p["kernel2"].shape == (U, U)
+            np.testing.assert_array_equal(p["bias1"], np.zeros(U))
+            np.testing.assert_array_equal(p["bias2"], np.zeros(U))
+            for kernel in (p["kernel1"], p["kernel2"]):
+                np.testing.assert_allclose(kernel.std(), 1 / np.sqrt(kernel.shape[0]), rtol=0.05)
+                assert abs(kernel.mean()) < 0.05 / np.sqrt(kernel.shape[0])
+
+
+def np_elu(x):
+    return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
+
+
+def np_cpc_loss(params, feat, actions, z_aug, weights, cpc_actions):
+    """AC-CPC one head at a time, float64: head k on the concatenated inputs
+    x_k = [s_t, a_t .. a_{t+k-1}] for t < T-k against z'_{t+k}, then its InfoNCE over the
+    B (T-k) flattened positions. Returns (loss, per-k losses, predictions, targets)."""
+    f64 = lambda tree: {name: np.asarray(x, np.float64) for name, x in tree.items()}
+    pred_params, rep_params = f64(params["cpc_predictors"]), f64(params["cpc_representations"])
+    feat, actions, z_aug = (np.asarray(x, np.float64) for x in (feat, actions, z_aug))
+
+    def head(p, k, x):
+        h = np_elu(x @ p[f"kernel1_{k}"] + p[f"bias1_{k}"])
+        return np_elu(h @ p[f"kernel2_{k}"] + p[f"bias2_{k}"])
+
+    T = feat.shape[1]
+    per_k, preds, targets = [], [], []
+    for k in range(len(weights)):
+        x = feat[:, : T - k]
+        if cpc_actions:
+            x = np.concatenate([x] + [actions[:, i : T - k + i] for i in range(k)], axis=-1)
+        pred, target = head(pred_params, k, x), head(rep_params, k, z_aug[:, k:])  # (B, T-k, U)
+        logits = pred.reshape(-1, pred.shape[-1]) @ target.reshape(-1, target.shape[-1]).T
+        top = logits.max(-1)
+        lse = top + np.log(np.exp(logits - top[:, None]).sum(-1))
+        per_k.append(np.mean(lse - np.diagonal(logits)))
+        preds.append(pred)
+        targets.append(target)
+    per_k = np.array(per_k)
+    return float(np.sum(np.asarray(weights, np.float64) * per_k)), per_k, preds, targets
+
+
+@pytest.mark.parametrize("cpc_actions", [True, False])
+def test_cpc_heads_equal_one_head_at_a_time(cpc_actions):
+    """All K heads at once, masked and shifted, give the loss of the heads one at a time."""
+    wm, params, inputs = cpc_setup(cpc_actions)
+    weights = losses.cpc_weights(wm.config.cpc_steps)
+
+    @jax.jit
+    def loss_fn(params, feat, actions, z_aug):
+        preds, targets = wm.apply({"params": params}, feat, actions, z_aug, method=WorldModel.cpc)
+        return losses.ac_cpc_loss(preds, targets, weights), preds, targets
+
+    (loss, metrics), preds, targets = loss_fn(params, *inputs)
+    want, want_per_k, want_preds, want_targets = np_cpc_loss(params, *inputs, weights, cpc_actions)
+    T = inputs[0].shape[1]
+    for k in range(wm.config.cpc_steps):
+        np.testing.assert_allclose(preds[k][:, : T - k], want_preds[k], atol=1e-5)
+        np.testing.assert_allclose(targets[k][:, : T - k], want_targets[k], atol=1e-5)
+    np.testing.assert_allclose(metrics["cpc_loss"], want_per_k, atol=1e-5)
+    np.testing.assert_allclose(loss, want, atol=1e-5)
 
 
 def test_paper_parameter_counts():

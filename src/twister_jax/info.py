@@ -6,7 +6,6 @@ The reference figures are those of the original implementation built for Pong (6
 from __future__ import annotations
 
 import argparse
-import collections
 
 import jax
 import numpy as np
@@ -23,12 +22,8 @@ def count(tree) -> int:
 
 
 def component_counts(wm_params) -> dict[str, int]:
-    """World-model parameters grouped by component (top-level submodule; CPC heads merged)."""
-    counts: dict[str, int] = collections.defaultdict(int)
-    for name, sub in wm_params.items():
-        group = name.rsplit("_", 1)[0] if name.startswith("cpc_") else name
-        counts[group] += count(sub)
-    return dict(counts)
+    """World-model parameters grouped by component (top-level submodule)."""
+    return {name: count(sub) for name, sub in wm_params.items()}
 
 
 def main(argv=None) -> None:

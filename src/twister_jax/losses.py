@@ -14,7 +14,7 @@ Actor-critic arrays are time-major, `[H+1, ...]`, index 0 being the imagination 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import TypeVar
 
 import chex
@@ -310,15 +310,23 @@ def discount_weights(continues: chex.Array, gamma: float) -> chex.Array:
 
 
 @_named
-def infonce(queries: chex.Array, keys: chex.Array) -> tuple[chex.Array, chex.Array]:
+def infonce(
+    queries: chex.Array, keys: chex.Array, valid: chex.Array | None = None
+) -> tuple[chex.Array, chex.Array]:
     """InfoNCE with in-batch negatives and dot-product scores, in float32.
 
     `s_ij = q_i . k_j`, `loss_i = logsumexp_j s_ij - s_ii`, `accuracy_i = [argmax_j s_ij == i]`.
     No normalisation, no temperature; gradient flows to both queries and keys.
 
+    With a mask, `j` runs over the valid rows only: invalid keys are no negatives (excluded from
+    the logsumexp and the argmax), and invalid rows get loss 0 and accuracy 0 (and no gradient),
+    so `sum(loss) / sum(valid)` is the mean over the valid rows. This is the InfoNCE of the
+    valid subset, computed at a fixed shape.
+
     Args:
       queries: `[N, D]` predictions; row `i`'s positive is `keys[i]`.
-      keys: `[N, D]` targets; every other row is a negative for row `i`.
+      keys: `[N, D]` targets; every other (valid) row is a negative for row `i`.
+      valid: optional `[N]` bool, which rows take part; all of them when `None`.
 
     Returns:
       `(loss, accuracy)`, each `[N]` float32.
@@ -327,9 +335,17 @@ def infonce(queries: chex.Array, keys: chex.Array) -> tuple[chex.Array, chex.Arr
     chex.assert_equal_shape([queries, keys])
     logits = jnp.matmul(_f32(queries), _f32(keys).T, precision=jax.lax.Precision.HIGHEST)  # (N, N)
     positives = jnp.diagonal(logits)
+    if valid is not None:
+        chex.assert_shape(valid, logits.shape[:1])
+        valid = jnp.asarray(valid, bool)
+        # The lowest finite float rather than -inf keeps every row finite, even with no valid key.
+        logits = jnp.where(valid[None, :], logits, jnp.finfo(jnp.float32).min)
     loss = jax.nn.logsumexp(logits, axis=-1) - positives
     index = jnp.arange(logits.shape[0])
     accuracy = (jnp.argmax(logits, axis=-1) == index).astype(jnp.float32)
+    if valid is not None:
+        loss = jnp.where(valid, loss, 0.0)
+        accuracy = jnp.where(valid, accuracy, 0.0)
     return loss, accuracy
 
 
@@ -347,40 +363,47 @@ def cpc_weights(num_steps: int, decay: float | None = 0.75) -> chex.Array:
 
 @_named
 def ac_cpc_loss(
-    predictions: Sequence[chex.Array],
-    targets: Sequence[chex.Array],
+    predictions: chex.Array,
+    targets: chex.Array,
     weights: chex.Array,
 ) -> tuple[chex.Array, dict[str, chex.Array]]:
     """AC-CPC loss, `sum_k w_k mean_{b, t} InfoNCE_k`, one InfoNCE per step `k`.
 
-    For step `k` the `N = B (T-k)` valid positions are flattened into one batch: the positive of
-    the prediction at `(b, t)` is the target of `z'_{b, t+k}`, every other position is a negative.
+    For step `k` the `N_k = B (T-k)` valid positions `t < T-k` are flattened into one batch:
+    the positive of the prediction at `(b, t)` is the target at `(b, t)` (the representation of
+    `z'_{b, t+k}`), every other valid position is a negative; positions `t >= T-k` are padding
+    and take no part. All `K` steps are one batched `[K, B*T, B*T]` score matmul.
 
     Args:
-      predictions: `K` arrays, element `k` `[B, T-k, D]`, the predictor output at `(b, t)`.
-      targets: `K` arrays, element `k` `[B, T-k, D]`, the representation of `z'_{t+k}`.
+      predictions: `[K, B, T, D]`, element `[k, b, t]` the step-`k` predictor output at `(b, t)`.
+      targets: `[K, B, T, D]`, element `[k, b, t]` the step-`k` representation of `z'_{b, t+k}`.
       weights: `[K]`, e.g. `cpc_weights(K)`.
 
     Returns:
-      `(loss, metrics)`: scalar float32 loss and `{"cpc_loss": [K], "cpc_accuracy": [K]}`.
+      `(loss, metrics)`: scalar float32 loss and `{"cpc_loss": [K], "cpc_accuracy": [K]}`, the
+      mean InfoNCE and accuracy of each step over its `N_k` valid positions.
+
+    Raises:
+      ValueError: if `weights` is not `[K]`, or `T < K` (no valid position for step `K-1`).
     """
-    chex.assert_rank(weights, 1)
-    if not len(predictions) == len(targets) == weights.shape[0]:
-        raise ValueError(
-            f"got {len(predictions)} predictions, {len(targets)} targets and "
-            f"{weights.shape[0]} weights"
-        )
-    losses, accuracies = [], []
-    for e_hat_k, e_k in zip(predictions, targets, strict=True):  # over the K heads, not time
-        chex.assert_equal_shape([e_hat_k, e_k])
-        loss_k, accuracy_k = infonce(
-            e_hat_k.reshape(-1, e_hat_k.shape[-1]), e_k.reshape(-1, e_k.shape[-1])
-        )  # (B * (T-k),)
-        losses.append(jnp.mean(loss_k))
-        accuracies.append(jnp.mean(accuracy_k))
-    cpc_loss = jnp.stack(losses)  # (K,)
+    chex.assert_rank([predictions, targets, weights], [4, 4, 1])
+    chex.assert_equal_shape([predictions, targets])
+    K, B, T, D = predictions.shape
+    if weights.shape[0] != K:
+        raise ValueError(f"got {K} prediction steps and {weights.shape[0]} weights")
+    if T < K:
+        raise ValueError(f"T = {T} positions leave none for step k = {K - 1}; need T >= K = {K}")
+    steps = np.arange(K)
+    valid = np.arange(T)[None, :] < (T - steps)[:, None]  # (K, T): t < T - k
+    valid = np.broadcast_to(valid[:, None, :], (K, B, T)).reshape(K, B * T)
+    loss_k, accuracy_k = jax.vmap(infonce)(
+        predictions.reshape(K, B * T, D), targets.reshape(K, B * T, D), valid
+    )  # (K, B*T) each, 0 at the padding
+    count = (B * (T - steps)).astype(np.float32)  # (K,) N_k
+    cpc_loss = jnp.sum(loss_k, axis=-1) / count
+    cpc_accuracy = jnp.sum(accuracy_k, axis=-1) / count
     loss = jnp.sum(_f32(weights) * cpc_loss)
-    return loss, {"cpc_loss": cpc_loss, "cpc_accuracy": jnp.stack(accuracies)}
+    return loss, {"cpc_loss": cpc_loss, "cpc_accuracy": cpc_accuracy}
 
 
 # ---------------------------------------------------------------------------------------------

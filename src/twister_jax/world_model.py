@@ -98,13 +98,14 @@ def world_model_loss(params, batch: Batch, key: jax.Array, networks: Networks,
         z_hat = flat(sample_onehot(key_prior, prior_logits))
         feat_hat = jnp.concatenate([z_hat, h.astype(z_hat.dtype)], axis=-1)
         z_aug = flat(sample_onehot(key_aug, aug_logits))
-        preds, targets = apply(WorldModel.cpc, feat_hat, action, z_aug)
+        preds, targets = apply(WorldModel.cpc, feat_hat, action, z_aug)  # (K, B, T, U) each
+        num_steps = preds.shape[0]
         decay = lc.cpc_decay if lc.cpc_weighting == "geometric" else None
-        weights = losses.cpc_weights(len(preds), decay)
+        weights = losses.cpc_weights(num_steps, decay)
         cpc, cpc_metrics = losses.ac_cpc_loss(preds, targets, weights)
         loss = loss + lc.cpc_scale * cpc
         metrics["wm/cpc"] = cpc
-        for k in range(len(preds)):
+        for k in range(num_steps):
             metrics[f"cpc/loss_{k}"] = cpc_metrics["cpc_loss"][k]
             metrics[f"cpc/accuracy_{k}"] = cpc_metrics["cpc_accuracy"][k]
 

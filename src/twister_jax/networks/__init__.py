@@ -16,7 +16,7 @@ import numpy as np
 
 from twister_jax import losses
 from twister_jax.config import ModelConfig
-from twister_jax.networks.heads import MLP, CPCHead
+from twister_jax.networks.heads import MLP, CPCHeads
 from twister_jax.networks.tssm import TSSM
 from twister_jax.networks.vision import Decoder, Encoder, dense_init
 from twister_jax.types import KVCache
@@ -46,8 +46,9 @@ class WorldModel(nn.Module):
         self.dynamics = nn.Dense(c.latent_dim, kernel_init=dense_init, dtype=dtype)
         self.reward_head = MLP(c.num_bins, c.mlp_units, c.mlp_layers, True, c.ln_eps, dtype)
         self.continue_head = MLP(1, c.mlp_units, c.mlp_layers, False, c.ln_eps, dtype)
-        self.cpc_predictors = [CPCHead(c.cpc_units, dtype) for _ in range(c.cpc_steps)]
-        self.cpc_representations = [CPCHead(c.cpc_units, dtype) for _ in range(c.cpc_steps)]
+        action_step = self.action_dim if self.cpc_actions else 0
+        self.cpc_predictors = CPCHeads(c.cpc_steps, c.cpc_units, action_step, dtype)
+        self.cpc_representations = CPCHeads(c.cpc_steps, c.cpc_units, 0, dtype)
 
     def _latent_logits(self, x):
         c = self.config
@@ -83,25 +84,32 @@ class WorldModel(nn.Module):
         return self.tssm.step(z_prev, a_prev, is_first, cache)
 
     def cpc(self, feat, actions, z_aug):
-        """AC-CPC predictions and targets for k = 0..K-1.
+        """AC-CPC predictions and targets of the K steps k = 0..K-1, all heads at once.
 
         Args:
           feat: [B, T, L*C + D] prior-side model states [z_hat_t, h_t].
           actions: [B, T, A] a_t (as fed to the model).
           z_aug: [B, T, L*C] latents of the augmented views.
         Returns:
-          (predictions, targets): lists over k of [B, T-k, cpc_units]; predictions[k][:, t] is
-          p^k(s_t, a_t..a_{t+k-1}), targets[k][:, t] is q^k(z'_{t+k}).
+          (predictions, targets), each [K, B, T, cpc_units] float32: predictions[k][:, t] is
+          p^k(s_t, a_t..a_{t+k-1}) and targets[k][:, t] is q^k(z'_{t+k}). Only t < T-k is
+          meaningful; the rest is padding (predictions from zero actions past the window,
+          zero targets), for the loss to mask.
         """
-        T = feat.shape[1]
-        preds, targets = [], []
-        for k in range(self.config.cpc_steps):
-            x = feat[:, : T - k]
-            if self.cpc_actions and k > 0:
-                future = [actions[:, i : T - k + i] for i in range(k)]
-                x = jnp.concatenate([x] + future, axis=-1)  # (B, T-k, F + k*A)
-            preds.append(self.cpc_predictors[k](x))
-            targets.append(self.cpc_representations[k](z_aug[:, k:]))
+        K, T = self.config.cpc_steps, feat.shape[1]
+        if self.cpc_actions:
+            # future[:, t, i*A:(i+1)*A] = a_{t+i} for i < K-1, zero where t+i >= T.
+            t_plus_i = jnp.arange(T)[:, None] + jnp.arange(K - 1)[None, :]  # (T, K-1)
+            future = jnp.take(actions, t_plus_i, axis=1, mode="fill", fill_value=0)
+            future = future.reshape(feat.shape[:2] + (-1,))  # (B, T, (K-1) A)
+            preds = self.cpc_predictors(feat, future)  # (K, B, T, U)
+        else:
+            preds = self.cpc_predictors(feat)
+        reps = self.cpc_representations(z_aug)  # (K, B, T, U): q^k(z'_t) at every t
+        # targets[k][:, t] = reps[k][:, t+k], zero where t+k >= T.
+        t_plus_k = jnp.arange(T)[None, :] + jnp.arange(K)[:, None]  # (K, T)
+        targets = jnp.take_along_axis(reps, t_plus_k[:, None, :, None], axis=2, mode="fill",
+                                      fill_value=0)  # (K, B, T, U)
         return preds, targets
 
     def __call__(self, obs, action, is_first):
