@@ -367,7 +367,9 @@ def test_infonce_mask(variant):
     np.testing.assert_allclose(variant(losses.infonce)(q, k, np.ones(12, bool))[0],
                                variant(losses.infonce)(q, k)[0], rtol=1e-6)
     none = np.zeros(12, bool)
-    np.testing.assert_array_equal(variant(losses.infonce)(q, k, none)[0], 0.0)
+    loss_none, acc_none = variant(losses.infonce)(q, k, none)
+    np.testing.assert_array_equal(loss_none, 0.0)
+    np.testing.assert_array_equal(acc_none, 0.0)
     g = jax.grad(lambda a: losses.infonce(a, k, none)[0].sum())(q)
     np.testing.assert_array_equal(g, 0.0)
 
@@ -402,7 +404,9 @@ def test_ac_cpc_loss(variant, decay):
     rng = _rng(15)
     batch, time, dim, steps = 2, 6, 4, 3
     preds = [rng.normal(size=(batch, time - k, dim)).astype(np.float32) for k in range(steps)]
-    targets = [rng.normal(size=(batch, time - k, dim)).astype(np.float32) for k in range(steps)]
+    # Targets near their predictions, so that many positions are right and the accuracy is far
+    # from chance (1 / N_k).
+    targets = [(p + 0.5 * rng.normal(size=p.shape)).astype(np.float32) for p in preds]
     # The stacked [K, B, T, D] form: step k valid for t < T-k, large random padding after, so
     # that padding taking any part changes the loss.
     stacked_preds, stacked_targets = 10 * rng.normal(size=(2, steps, batch, time, dim))
@@ -418,6 +422,7 @@ def test_ac_cpc_loss(variant, decay):
     ]
     want_loss = np.array([lk.mean() for lk, _ in per_k])
     want_acc = np.array([ak.mean() for _, ak in per_k])
+    assert np.all(want_acc > 0.3) and np.all(want_acc < 1), want_acc  # chance: 1/12 .. 1/8
     np_w = np.ones(steps) if decay is None else decay ** np.arange(steps)
     np_w = np_w / np_w.sum()
     np.testing.assert_allclose(metrics["cpc_loss"], want_loss, rtol=1e-5)
@@ -442,7 +447,15 @@ def test_ac_cpc_loss_checks_its_shapes():
         losses.ac_cpc_loss(short, short, losses.cpc_weights(3))
     with pytest.raises(AssertionError):
         losses.ac_cpc_loss(x, x[:, :, :4], losses.cpc_weights(3))
+    with pytest.raises(AssertionError):
+        losses.ac_cpc_loss(x[0], x[0], losses.cpc_weights(2))  # rank 3
     losses.ac_cpc_loss(x[:, :, :3], x[:, :, :3], losses.cpc_weights(3))  # T = K is enough
+    # The per-step list form is refused by name.
+    per_step = [x[k, :, : 5 - k] for k in range(3)]
+    with pytest.raises(TypeError, match=r"stacked \[K, B, T, D\]"):
+        losses.ac_cpc_loss(per_step, per_step, losses.cpc_weights(3))
+    with pytest.raises(TypeError, match="targets"):
+        losses.ac_cpc_loss(x, tuple(x), losses.cpc_weights(3))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import chex
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,6 +18,7 @@ from twister_jax.config import AgentConfig, debug_agent
 from twister_jax.envs.base import ActionSpec
 from twister_jax.info import component_counts, count
 from twister_jax.networks import WorldModel, make_networks
+from twister_jax.networks.heads import CPCHeads
 from twister_jax.world_model import flat
 
 
@@ -103,6 +105,16 @@ def test_cpc_head_parameters(cpc_actions):
                 assert abs(kernel.mean()) < 0.05 / np.sqrt(kernel.shape[0])
 
 
+def perturb(params, seed: int = 1):
+    """Every parameter, kernels and biases, plus random noise (biases start at zero, which would
+    hide a bias given to the wrong head or dropped)."""
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    rng = np.random.default_rng(seed)
+    noisy = [np.asarray(x) + rng.normal(size=x.shape).astype(np.float32)
+             * (0.5 / np.sqrt(x.shape[0]) if x.ndim == 2 else 0.3) for x in leaves]
+    return jax.tree_util.tree_unflatten(treedef, noisy)
+
+
 def np_elu(x):
     return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
 
@@ -140,6 +152,7 @@ def np_cpc_loss(params, feat, actions, z_aug, weights, cpc_actions):
 def test_cpc_heads_equal_one_head_at_a_time(cpc_actions):
     """All K heads at once, masked and shifted, give the loss of the heads one at a time."""
     wm, params, inputs = cpc_setup(cpc_actions)
+    params = perturb(params)
     weights = losses.cpc_weights(wm.config.cpc_steps)
 
     @jax.jit
@@ -155,6 +168,72 @@ def test_cpc_heads_equal_one_head_at_a_time(cpc_actions):
         np.testing.assert_allclose(targets[k][:, : T - k], want_targets[k], atol=1e-5)
     np.testing.assert_allclose(metrics["cpc_loss"], want_per_k, atol=1e-5)
     np.testing.assert_allclose(loss, want, atol=1e-5)
+
+
+def dense_heads(params, x, extra, num_heads, step, dtype):
+    """K separate `nn.Dense -> ELU -> nn.Dense -> ELU` heads in `dtype`, head k on
+    `[x, extra[..., :k step]]`, with CPCHeads' parameters: [K, ..., U] float32."""
+    outs = []
+    for k in range(num_heads):
+        h = x if k * step == 0 else jnp.concatenate([x, extra[..., : k * step]], axis=-1)
+        for layer in (1, 2):
+            kernel = params[f"kernel{layer}_{k}"]
+            dense = nn.Dense(kernel.shape[-1], dtype=dtype)
+            h = nn.elu(dense.apply({"params": {"kernel": kernel,
+                                               "bias": params[f"bias{layer}_{k}"]}}, h))
+        outs.append(h.astype(jnp.float32))
+    return jnp.stack(outs)
+
+
+def heads_setup(step: int, dtype, K: int = 4, U: int = 32, F: int = 24, B: int = 3, T: int = 5):
+    """CPCHeads with perturbed parameters and random inputs (extra None when step is 0)."""
+    heads = CPCHeads(K, U, step, dtype)
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(B, T, F)).astype(np.float32)
+    extra = rng.normal(size=(B, T, (K - 1) * step)).astype(np.float32) if step else None
+    params = perturb(heads.init(jax.random.PRNGKey(0), x, extra)["params"])
+    return heads, params, x, extra
+
+
+@pytest.mark.parametrize("step", [3, 0])
+def test_cpc_heads_bfloat16_equal_dense_heads(step):
+    """In bfloat16, the heads at once round as K nn.Dense(dtype=bfloat16) heads of the
+    concatenated inputs do: every output within two bfloat16 ulps (2^-7 relative) of theirs,
+    and few outputs off at all (rounding the first layer twice, as a matmul of x plus one of
+    extra would, moves about 30% of them by an ulp)."""
+    heads, params, x, extra = heads_setup(step, jnp.bfloat16)
+    got = jax.jit(lambda p: heads.apply({"params": p}, x, extra))(params)
+    want = jax.jit(lambda p: dense_heads(p, x, extra, heads.num_heads, step, jnp.bfloat16))(params)
+    chex.assert_type(got, jnp.float32)
+    chex.assert_shape(got, want.shape)
+    assert float(jnp.abs(want).mean()) > 0.3  # O(1) outputs
+    np.testing.assert_allclose(got, want, rtol=1e-2, atol=1e-2)
+    assert float(jnp.mean(got != want)) < 0.05
+
+
+@pytest.mark.parametrize("step", [3, 0])
+def test_cpc_heads_gradient_equals_dense_heads(step):
+    """float32: the gradient of a scalar of the outputs, w.r.t. every parameter and the inputs,
+    equals that of the K heads one at a time."""
+    heads, params, x, extra = heads_setup(step, jnp.float32)
+    w = np.random.default_rng(3).normal(size=(heads.num_heads,) + x.shape[:-1] + (heads.units,))
+
+    def scalar(out):
+        return jnp.sum(jnp.asarray(w, jnp.float32) * out)
+
+    def got_fn(p, x, extra):
+        return scalar(heads.apply({"params": p}, x, extra))
+
+    def want_fn(p, x, extra):
+        return scalar(dense_heads(p, x, extra, heads.num_heads, step, jnp.float32))
+
+    args = (0, 1, 2) if step else (0, 1)
+    got = jax.jit(jax.grad(got_fn, args))(params, x, extra)
+    want = jax.jit(jax.grad(want_fn, args))(params, x, extra)
+    chex.assert_trees_all_equal_shapes(got, want)
+    for g, v in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
+        assert np.abs(v).max() > 0
+        np.testing.assert_allclose(g, v, rtol=1e-5, atol=1e-5)
 
 
 def test_paper_parameter_counts():

@@ -384,8 +384,17 @@ def ac_cpc_loss(
       mean InfoNCE and accuracy of each step over its `N_k` valid positions.
 
     Raises:
-      ValueError: if `weights` is not `[K]`, or `T < K` (no valid position for step `K-1`).
+      TypeError: if `predictions` or `targets` is a list or tuple (one array per step) rather
+        than the stacked `[K, B, T, D]` array.
+      ValueError: if `weights` does not hold `K` values, or `T < K` (no valid position for step
+        `K-1`).
+      AssertionError: (chex) if the ranks are not 4, 4 and 1, or `predictions` and `targets`
+        differ in shape.
     """
+    for name, x in (("predictions", predictions), ("targets", targets)):
+        if isinstance(x, (list, tuple)):
+            raise TypeError(f"{name} must be one stacked [K, B, T, D] array (step k valid for "
+                            f"t < T-k), not a {type(x).__name__} of per-step arrays")
     chex.assert_rank([predictions, targets, weights], [4, 4, 1])
     chex.assert_equal_shape([predictions, targets])
     K, B, T, D = predictions.shape

@@ -106,10 +106,10 @@ class WorldModel(nn.Module):
         else:
             preds = self.cpc_predictors(feat)
         reps = self.cpc_representations(z_aug)  # (K, B, T, U): q^k(z'_t) at every t
-        # targets[k][:, t] = reps[k][:, t+k], zero where t+k >= T.
-        t_plus_k = jnp.arange(T)[None, :] + jnp.arange(K)[:, None]  # (K, T)
-        targets = jnp.take_along_axis(reps, t_plus_k[:, None, :, None], axis=2, mode="fill",
-                                      fill_value=0)  # (K, B, T, U)
+        # targets[k][:, t] = reps[k][:, t+k], zero where t+k >= T: static slices and pads, whose
+        # backward is a slice too (no scatter-add).
+        targets = jnp.stack([jnp.pad(reps[k, :, k:], ((0, 0), (0, k), (0, 0)))
+                             for k in range(K)])  # (K, B, T, U)
         return preds, targets
 
     def __call__(self, obs, action, is_first):

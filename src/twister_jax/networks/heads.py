@@ -42,7 +42,9 @@ class CPCHeads(nn.Module):
     blocks of `extra` (the predictors' future actions `a_t .. a_{t+k-1}`), so its first kernel
     `W1_k` is `[F + k * extra_step, units]`: the same parameters, initialisers (LeCun-normal
     kernels, zero biases) and maths as `K` separate `nn.Dense -> ELU -> nn.Dense -> ELU` stacks.
-    Per head the parameters are `kernel1_k`, `bias1_k`, `kernel2_k` and `bias2_k`.
+    Per head the parameters are `kernel1_k`, `bias1_k`, `kernel2_k` and `bias2_k`; the first
+    layer is one matmul of `[x, extra]` against the `W1_k` zero-padded to a common height, the
+    second one matmul batched over the heads.
 
     x [..., F], extra [..., (K-1) * extra_step] (only when `extra_step > 0`)
     -> [K, ..., units] float32, element `k` the output of head `k`.
@@ -68,18 +70,17 @@ class CPCHeads(nn.Module):
         b2 = [self.param(f"bias2_{k}", bias_init, (U,)) for k in range(K)]
         dtype = self.dtype
 
-        # First layer: x against every head's first F rows in one matmul, plus the extra inputs
-        # against the remaining rows, zero-padded to (K-1) * step (so head k sees k blocks).
-        # Both parts are summed in float32 and rounded once, as one matmul of [x, extra] would.
-        w1_x = jnp.stack([w[:F] for w in w1]).astype(dtype)  # (K, F, U)
-        h = jnp.einsum("...f,kfu->...ku", x.astype(dtype), w1_x,
-                       preferred_element_type=jnp.float32)  # (..., K, U)
-        if extra_dim:
-            w1_extra = jnp.stack([jnp.pad(w[F:], ((0, (K - 1 - k) * step), (0, 0)))
-                                  for k, w in enumerate(w1)]).astype(dtype)  # (K, (K-1) step, U)
-            h = h + jnp.einsum("...j,kju->...ku", extra.astype(dtype), w1_extra,
-                               preferred_element_type=jnp.float32)
-        h = nn.elu(h.astype(dtype) + jnp.stack(b1).astype(dtype))
+        # First layer: one matmul of [x, extra] against every head's W1_k, zero-padded to
+        # F + (K-1) * step rows so that head k sees only its first k blocks of extra (the padding
+        # is no parameter and gets no gradient). In the compute dtype, forward and backward, with
+        # the one rounding of K `nn.Dense(dtype=dtype)` layers of the concatenated inputs.
+        rows = F + (K - 1) * step
+        inputs = x.astype(dtype)
+        if extra is not None:
+            inputs = jnp.concatenate([inputs, extra.astype(dtype)], axis=-1)  # (..., rows)
+        w1 = jnp.stack([jnp.pad(w, ((0, rows - w.shape[0]), (0, 0))) for w in w1])  # (K, rows, U)
+        h = jnp.einsum("...f,kfu->...ku", inputs, w1.astype(dtype))  # (..., K, U)
+        h = nn.elu(h + jnp.stack(b1).astype(dtype))
         # Second layer: one matmul batched over the heads, head axis first.
         h = jnp.einsum("...ku,kuv->k...v", h, jnp.stack(w2).astype(dtype))  # (K, ..., U)
         b2 = jnp.stack(b2).astype(dtype).reshape((K,) + (1,) * (h.ndim - 2) + (U,))
