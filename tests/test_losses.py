@@ -331,7 +331,6 @@ def test_infonce(variant):
     assert 0 < want_acc.mean() < 1
     np.testing.assert_allclose(loss, want_loss, rtol=1e-5)
     np.testing.assert_array_equal(acc, want_acc)
-    # Hand: distinct keys equal to their queries are all right; rolled keys all wrong.
     # Hand: keys equal to their (distinct) queries are all right, rolled keys all wrong;
     # loss_i = log(e^25 + 3 e^0) - 25.
     eye = 5.0 * np.eye(4, dtype=np.float32)
@@ -340,8 +339,29 @@ def test_infonce(variant):
     np.testing.assert_allclose(loss, np.log1p(3 * np.exp(-25.0)), atol=1e-6)
     _, acc = variant(losses.infonce)(eye, np.roll(eye, 1, axis=0))
     np.testing.assert_array_equal(acc, np.zeros(4))
-    loss_bf16, _ = variant(losses.infonce)(q.astype(jnp.bfloat16), k.astype(jnp.bfloat16))
-    assert loss_bf16.dtype == jnp.float32
+    # bfloat16 inputs: float32 results, whose scores are exact products of the bfloat16 values
+    # (a bfloat16 matmul accumulated in float32), so they match float64 of those values.
+    qb, kb = q.astype(jnp.bfloat16), k.astype(jnp.bfloat16)
+    loss_bf16, acc_bf16 = variant(losses.infonce)(qb, kb)
+    assert loss_bf16.dtype == acc_bf16.dtype == jnp.float32
+    want_loss, want_acc = np_infonce(np.asarray(qb, np.float64), np.asarray(kb, np.float64))
+    np.testing.assert_allclose(loss_bf16, want_loss, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(acc_bf16, want_acc)
+    # One input bfloat16, one float32: scored in float32.
+    loss_mixed, _ = variant(losses.infonce)(qb, k)
+    want_loss, _ = np_infonce(np.asarray(qb, np.float64), k.astype(np.float64))
+    np.testing.assert_allclose(loss_mixed, want_loss, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_infonce_has_no_gather_or_scatter(dtype):
+    """The positives are masked from the scores, not gathered by jnp.diagonal: neither the loss
+    nor its gradient gathers or scatters (a diagonal's gradient scatters into an N x N array)."""
+    q, k = _rng(14).normal(size=(2, 16, 8)).astype(np.float32)
+    fn = jax.grad(lambda a, b: losses.infonce(a, b)[0].sum(), (0, 1))
+    text = jax.jit(fn).lower(q.astype(dtype), k.astype(dtype)).as_text()
+    assert "dot_general" in text
+    assert "gather" not in text and "scatter" not in text
 
 
 @VARIANTS

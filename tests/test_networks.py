@@ -172,7 +172,7 @@ def test_cpc_heads_equal_one_head_at_a_time(cpc_actions):
 
 def dense_heads(params, x, extra, num_heads, step, dtype):
     """K separate `nn.Dense -> ELU -> nn.Dense -> ELU` heads in `dtype`, head k on
-    `[x, extra[..., :k step]]`, with CPCHeads' parameters: [K, ..., U] float32."""
+    `[x, extra[..., :k step]]`, with CPCHeads' parameters: [K, ..., U] in `dtype`."""
     outs = []
     for k in range(num_heads):
         h = x if k * step == 0 else jnp.concatenate([x, extra[..., : k * step]], axis=-1)
@@ -181,7 +181,7 @@ def dense_heads(params, x, extra, num_heads, step, dtype):
             dense = nn.Dense(kernel.shape[-1], dtype=dtype)
             h = nn.elu(dense.apply({"params": {"kernel": kernel,
                                                "bias": params[f"bias{layer}_{k}"]}}, h))
-        outs.append(h.astype(jnp.float32))
+        outs.append(h)
     return jnp.stack(outs)
 
 
@@ -204,8 +204,9 @@ def test_cpc_heads_bfloat16_equal_dense_heads(step):
     heads, params, x, extra = heads_setup(step, jnp.bfloat16)
     got = jax.jit(lambda p: heads.apply({"params": p}, x, extra))(params)
     want = jax.jit(lambda p: dense_heads(p, x, extra, heads.num_heads, step, jnp.bfloat16))(params)
-    chex.assert_type(got, jnp.float32)
+    chex.assert_type([got, want], jnp.bfloat16)
     chex.assert_shape(got, want.shape)
+    got, want = np.asarray(got, np.float32), np.asarray(want, np.float32)
     assert float(jnp.abs(want).mean()) > 0.3  # O(1) outputs
     np.testing.assert_allclose(got, want, rtol=1e-2, atol=1e-2)
     assert float(jnp.mean(got != want)) < 0.05

@@ -316,7 +316,9 @@ def infonce(
     """InfoNCE with in-batch negatives and dot-product scores, in float32.
 
     `s_ij = q_i . k_j`, `loss_i = logsumexp_j s_ij - s_ii`, `accuracy_i = [argmax_j s_ij == i]`.
-    No normalisation, no temperature; gradient flows to both queries and keys.
+    No normalisation, no temperature; gradient flows to both queries and keys. The scores are
+    float32 sums of exact products: of the inputs as given when both are 16-bit floats (for
+    bfloat16 heads, a bfloat16 matmul with float32 accumulation), else of their float32 values.
 
     With a mask, `j` runs over the valid rows only: invalid keys are no negatives (excluded from
     the logsumexp and the argmax), and invalid rows get loss 0 and accuracy 0 (and no gradient),
@@ -333,15 +335,24 @@ def infonce(
     """
     chex.assert_rank([queries, keys], 2)
     chex.assert_equal_shape([queries, keys])
-    logits = jnp.matmul(_f32(queries), _f32(keys).T, precision=jax.lax.Precision.HIGHEST)  # (N, N)
-    positives = jnp.diagonal(logits)
+    queries, keys = jnp.asarray(queries), jnp.asarray(keys)
+    dtype = jnp.result_type(queries, keys)
+    if jnp.issubdtype(dtype, jnp.floating) and jnp.finfo(dtype).bits <= 16:
+        # Products of 16-bit floats are exact in float32, so the inputs' own matmul accumulated
+        # in float32 is as exact as one of their float32 copies (and runs on tensor cores).
+        logits = jnp.matmul(queries, keys.T, preferred_element_type=jnp.float32)  # (N, N)
+    else:
+        logits = jnp.matmul(_f32(queries), _f32(keys).T, precision=jax.lax.Precision.HIGHEST)
+    # s_ii picked by an elementwise mask (which fuses with the logsumexp), not by jnp.diagonal: a
+    # gather whose gradient is a scatter into an N x N array of zeros.
+    index = jnp.arange(logits.shape[0])
+    positives = jnp.sum(jnp.where(index[:, None] == index[None, :], logits, 0.0), axis=-1)
     if valid is not None:
         chex.assert_shape(valid, logits.shape[:1])
         valid = jnp.asarray(valid, bool)
         # The lowest finite float rather than -inf keeps every row finite, even with no valid key.
         logits = jnp.where(valid[None, :], logits, jnp.finfo(jnp.float32).min)
     loss = jax.nn.logsumexp(logits, axis=-1) - positives
-    index = jnp.arange(logits.shape[0])
     accuracy = (jnp.argmax(logits, axis=-1) == index).astype(jnp.float32)
     if valid is not None:
         loss = jnp.where(valid, loss, 0.0)

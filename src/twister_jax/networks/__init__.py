@@ -91,10 +91,10 @@ class WorldModel(nn.Module):
           actions: [B, T, A] a_t (as fed to the model).
           z_aug: [B, T, L*C] latents of the augmented views.
         Returns:
-          (predictions, targets), each [K, B, T, cpc_units] float32: predictions[k][:, t] is
-          p^k(s_t, a_t..a_{t+k-1}) and targets[k][:, t] is q^k(z'_{t+k}). Only t < T-k is
-          meaningful; the rest is padding (predictions from zero actions past the window,
-          zero targets), for the loss to mask.
+          (predictions, targets), each [K, B, T, cpc_units] in the compute dtype:
+          predictions[k][:, t] is p^k(s_t, a_t..a_{t+k-1}) and targets[k][:, t] is
+          q^k(z'_{t+k}). Only t < T-k is meaningful; the rest is padding (predictions from zero
+          actions past the window, zero targets), for the loss to mask.
         """
         K, T = self.config.cpc_steps, feat.shape[1]
         if self.cpc_actions:

@@ -47,7 +47,8 @@ class CPCHeads(nn.Module):
     second one matmul batched over the heads.
 
     x [..., F], extra [..., (K-1) * extra_step] (only when `extra_step > 0`)
-    -> [K, ..., units] float32, element `k` the output of head `k`.
+    -> [K, ..., units] in the compute dtype, element `k` the output of head `k` (in bfloat16
+    they go to InfoNCE as they are: its scores of 16-bit inputs are exact products).
     """
 
     num_heads: int
@@ -84,4 +85,4 @@ class CPCHeads(nn.Module):
         # Second layer: one matmul batched over the heads, head axis first.
         h = jnp.einsum("...ku,kuv->k...v", h, jnp.stack(w2).astype(dtype))  # (K, ..., U)
         b2 = jnp.stack(b2).astype(dtype).reshape((K,) + (1,) * (h.ndim - 2) + (U,))
-        return nn.elu(h + b2).astype(jnp.float32)
+        return nn.elu(h + b2)
