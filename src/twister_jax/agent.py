@@ -77,7 +77,7 @@ class Agent:
         shape = (c.num_blocks, num_envs, c.context, c.num_heads, c.width // c.num_heads)
         cache = KVCache(jnp.zeros(shape, jnp.dtype(c.compute_dtype)),
                         jnp.zeros(shape, jnp.dtype(c.compute_dtype)),
-                        jnp.zeros((num_envs, c.context), bool))
+                        jnp.zeros((num_envs, c.context), bool), jnp.zeros((), jnp.int32))
         return PolicyState(cache, jnp.zeros((num_envs, c.latent_dim), jnp.float32),
                            jnp.zeros((num_envs, self.action_spec.dim), jnp.float32))
 

@@ -39,7 +39,8 @@ def start_caches(posterior: Posterior, context: int) -> KVCache:
     """The KV cache of each of the B*T start states: tokens t - context + 1 .. t.
 
     Slot m of start t holds token j = t - context + 1 + m; it is valid iff j >= 0 and token j is in
-    the same episode as token t. Returns keys/values [layers, B*T, context, heads, d_head].
+    the same episode as token t (slot 0 the oldest: `next` = 0). Returns keys/values
+    [layers, B*T, context, heads, d_head].
     """
     layers, B, T = posterior.keys.shape[:3]
     j = jnp.arange(T)[:, None] - context + 1 + jnp.arange(context)[None, :]  # (T, context)
@@ -51,7 +52,8 @@ def start_caches(posterior: Posterior, context: int) -> KVCache:
         g = x[:, :, jc]  # (layers, B, T, context, heads, dh)
         return g.reshape((layers, B * T) + g.shape[3:])
 
-    return KVCache(gather(posterior.keys), gather(posterior.values), valid.reshape(B * T, -1))
+    return KVCache(gather(posterior.keys), gather(posterior.values), valid.reshape(B * T, -1),
+                   jnp.zeros((), jnp.int32))
 
 
 def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, networks: Networks,
@@ -65,18 +67,23 @@ def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, netwo
     start = ImagineCarry(posterior.z.reshape(n, -1), posterior.h.reshape(n, -1),
                          start_caches(posterior, context))
     not_first = jnp.zeros((n,), bool)
+    # The rollout's noise in two draws before the scan, so that each step runs no PRNG kernels.
+    key_action, key_latent = jax.random.split(key)
+    c = wm.config
+    action_noise = dists.policy_noise(key_action, (horizon, n), wm.action_dim, discrete)
+    latent_noise = jax.random.gumbel(key_latent, (horizon, n, c.num_latents, c.num_classes))
 
-    def step(carry: ImagineCarry, key):
-        key_action, key_latent = jax.random.split(key)
+    def step(carry: ImagineCarry, noise):
+        noise_action, noise_latent = noise
         feat = jnp.concatenate([carry.z, carry.h.astype(carry.z.dtype)], axis=-1)
-        action = dists.policy_sample(key_action, policy(feat), discrete)
+        action = dists.policy_from_noise(policy(feat), noise_action, discrete)
         h, cache = apply(WorldModel.step, carry.z, preprocess_action(action, discrete),
                          not_first, carry.cache)
         prior_logits = apply(WorldModel.prior, h)
-        z = flat(jax.lax.stop_gradient(dists.sample_onehot(key_latent, prior_logits)))
+        z = flat(jax.lax.stop_gradient(dists.onehot_from_gumbel(prior_logits, noise_latent)))
         return ImagineCarry(z, h, cache), (jnp.concatenate([z, h.astype(z.dtype)], -1), action)
 
-    _, (feats, actions) = jax.lax.scan(step, start, jax.random.split(key, horizon),
+    _, (feats, actions) = jax.lax.scan(step, start, (action_noise, latent_noise),
                                        unroll=unroll)
     feat0 = jnp.concatenate([start.z, start.h.astype(start.z.dtype)], axis=-1)
     feat = jnp.concatenate([feat0[None], feats], axis=0)  # (H+1, N, F)

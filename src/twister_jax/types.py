@@ -39,13 +39,17 @@ class TimeStep(NamedTuple):
 class KVCache(NamedTuple):
     """Keys and values of the last `context` tokens of N sequences, per Transformer layer.
 
-    k, v: [layers, N, context, heads, d_head], oldest token first; valid: [N, context] bool
-    (False for padding and for tokens of an earlier episode).
+    A ring buffer over the `context` slots, shared by the N sequences: slot `next` holds the
+    oldest token and is the one the next token overwrites, slot `next - 1` (mod context) the
+    newest. k, v: [layers, N, context, heads, d_head]; valid: [N, context] bool (False for
+    padding and for tokens of an earlier episode); next: () int32. A cache with `next = 0` is
+    ordered oldest first.
     """
 
     k: jnp.ndarray
     v: jnp.ndarray
     valid: jnp.ndarray
+    next: jnp.ndarray
 
 
 class PolicyState(NamedTuple):

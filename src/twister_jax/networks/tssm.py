@@ -65,7 +65,7 @@ class RelativeAttention(nn.Module):
     @nn.compact
     def __call__(self, x, memory, mask, dist, deterministic: bool):
         """x [N, Tq, D]; memory None or (k, v) [N, M, heads, d_head]; mask [N, Tq, M + Tq] bool;
-        dist [Tq, M + Tq] int32 in [0, context].
+        dist [Tq, M + Tq] int32 in [0, context], a constant or traced (a ring buffer's slots).
         Returns (out [N, Tq, D], (k, v) of the new tokens)."""
         n, tq, _ = x.shape
         heads, dh = self.num_heads, self.width // self.num_heads
@@ -197,18 +197,24 @@ class TSSM(nn.Module):
         """One token for each of N sequences, attending to its cache and itself (no dropout).
 
         z_prev [N, L*C], a_prev [N, A], is_first [N] bool (an episode start clears the cache);
-        cache holds keys/values [layers, N, context, heads, d_head], oldest first, and
-        valid [N, context]. Returns h [N, D] and the cache with this token appended and the
-        oldest dropped.
+        cache: the keys/values [layers, N, context, heads, d_head] of the last `context` tokens
+        in a ring buffer (see `KVCache`). Returns h [N, D] and the cache with this token written
+        over the oldest one, in place when the old cache is donated or carried by a scan.
         """
         valid = cache.valid & ~is_first[:, None]
         x = self.tokens(z_prev, a_prev, is_first)[:, None]  # (N, 1, D)
         mask = jnp.concatenate([valid, jnp.ones_like(valid[:, :1])], axis=1)[:, None]
-        dist = np.arange(self.context, -1, -1, dtype=np.int32)[None]  # (1, context + 1)
+        # Slot `next` holds the token `context` steps back, slot next - 1 the previous one.
+        age = self.context - jnp.mod(jnp.arange(self.context) - cache.next, self.context)
+        dist = jnp.concatenate([age, jnp.zeros((1,), age.dtype)])[None]  # (1, context + 1)
         h, k, v = self._blocks(x, cache.k, cache.v, mask, dist, True)
-        new = KVCache(
-            k=jnp.concatenate([cache.k[:, :, 1:], k.astype(cache.k.dtype)], axis=2),
-            v=jnp.concatenate([cache.v[:, :, 1:], v.astype(cache.v.dtype)], axis=2),
-            valid=jnp.concatenate([valid[:, 1:], jnp.ones_like(valid[:, :1])], axis=1),
-        )
+
+        def write(buf, new):  # new [layers, N, 1, heads, d_head] into slot `next`
+            return jax.lax.dynamic_update_slice_in_dim(buf, new.astype(buf.dtype), cache.next,
+                                                       axis=2)
+
+        new_valid = jax.lax.dynamic_update_slice_in_dim(
+            valid, jnp.ones_like(valid[:, :1]), cache.next, axis=1)
+        new = KVCache(write(cache.k, k), write(cache.v, v), new_valid,
+                      jnp.mod(cache.next + 1, self.context).astype(jnp.int32))
         return h[:, 0], new
