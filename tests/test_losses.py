@@ -282,12 +282,13 @@ def test_reconstruction_loss(variant):
 
 @VARIANTS
 @pytest.mark.parametrize("lam", [0.0, 0.95, 1.0])
-def test_lambda_returns(variant, lam):
+@pytest.mark.parametrize("unroll", [True, 1, 4])  # whole, none, and one that leaves a remainder
+def test_lambda_returns(variant, lam, unroll):
     rng = _rng(11)
     r = rng.normal(size=(16, 4))
     c = (rng.uniform(size=(16, 4)) > 0.2).astype(np.float64)
     v = rng.normal(size=(16, 4))
-    fn = functools.partial(losses.lambda_returns, gamma=0.997, lambda_=lam)
+    fn = functools.partial(losses.lambda_returns, gamma=0.997, lambda_=lam, unroll=unroll)
     got = variant(fn)(r.astype(np.float32), c.astype(np.float32), v.astype(np.float32))
     assert got.shape == (15, 4)
     np.testing.assert_allclose(got, np_lambda_returns(r, c, v, 0.997, lam), rtol=1e-5, atol=1e-5)
