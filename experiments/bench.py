@@ -84,7 +84,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=("paper", "debug"), default="paper",
-                   help="paper: AgentConfig() with Pong's 6 actions; debug: debug_agent()")
+                   help="paper: the GPU presets' agent (config.gpu_agent) with Pong's 6 actions, "
+                        "in --dtype; debug: debug_agent()")
     p.add_argument("--out", default=None,
                    help="JSON path (default experiments/results/bench-<device>-<date>.json)")
     p.add_argument("--steps", type=int, default=None,
@@ -103,8 +104,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="env families or names to skip, e.g. dmc or atari:pong")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
                    help="ModelConfig.compute_dtype of the networks")
-    p.add_argument("--unroll", type=int, default=1,
-                   help="ActorCriticConfig.unroll: imagination steps per scan iteration")
+    p.add_argument("--unroll", type=int, default=None,
+                   help="ActorCriticConfig.unroll: imagination steps per scan iteration "
+                        "(default: the preset's; paper: the whole horizon, as in training)")
     p.add_argument("--quick", action="store_true",
                    help="a few steps of everything and no DMC: a smoke run, not a measurement")
     p.add_argument("--seed", type=int, default=0)
@@ -121,10 +123,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     return args
 
 
-def agent_config(preset: str, dtype: str, unroll: int = 1) -> AgentConfig:
-    cfg = AgentConfig() if preset == "paper" else configs.debug_agent()
+def agent_config(preset: str, dtype: str, unroll: int | None = None) -> AgentConfig:
+    """The agent that the GPU training presets use (`paper`) or the debug agent, with `dtype`
+    compute and, unless None, `unroll` imagination steps per scan iteration."""
+    cfg = configs.gpu_agent() if preset == "paper" else configs.debug_agent()
+    ac = cfg.ac if unroll is None else dataclasses.replace(cfg.ac, unroll=unroll)
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, compute_dtype=dtype),
-                               ac=dataclasses.replace(cfg.ac, unroll=unroll))
+                               ac=ac)
 
 
 def synthetic_batch(rng: np.random.Generator, B: int, T: int, num_actions: int) -> Batch:
@@ -612,7 +617,7 @@ def main(argv: list[str] | None = None) -> int:
         "python": platform.python_version(),
         "preset": args.preset,
         "dtype": args.dtype,
-        "unroll": args.unroll,
+        "unroll": agent_cfg.ac.unroll,
         "quick": args.quick,
         "command": " ".join(sys.argv),
         "date": started.isoformat(timespec="seconds"),

@@ -80,8 +80,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="train: Agent.train_step; wm: its world-model update; ac: imagination "
                         "and the actor-critic update from a synthetic posterior")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
-    p.add_argument("--unroll", type=int, default=1,
-                   help="ActorCriticConfig.unroll: imagination steps per scan iteration")
+    p.add_argument("--unroll", type=int, default=None,
+                   help="ActorCriticConfig.unroll: imagination steps per scan iteration "
+                        "(default: the preset's; paper: the whole horizon, as in training)")
     p.add_argument("--timed", type=int, default=30, help="untraced steps timed for step_ms")
     p.add_argument("--steps", type=int, default=5, help="steps under the profiler")
     p.add_argument("--top", type=int, default=40, help="instructions listed by kernel time")
@@ -307,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
         "preset": args.preset,
         "part": args.part,
         "dtype": args.dtype,
-        "unroll": args.unroll,
+        "unroll": agent_cfg.ac.unroll,
         "B": agent_cfg.batch_size,
         "T": agent_cfg.seq_len,
         "command": " ".join(sys.argv),
