@@ -127,12 +127,13 @@ def direction(op_name: str) -> str:
 
 def kind(kernel: str) -> str:
     """The kind of a kernel, by its name; cuDNN's convolutions are implicit GEMMs, so their
-    markers are looked for before the GEMMs' ("convert" fusions are dtype casts)."""
+    markers are looked for before the GEMMs' ("convert" fusions are dtype casts; "nvjet" names
+    cuBLASLt's GEMMs on Hopper)."""
     k = kernel.lower().replace("convert", "")
     if any(s in k for s in ("convolution", "conv_", "convolve", "implicit", "dgrad", "wgrad",
                             "fprop")):
         return "convolution"
-    if any(s in k for s in ("gemm", "xmma", "cutlass", "matmul", "dot")):
+    if any(s in k for s in ("gemm", "xmma", "cutlass", "matmul", "dot", "nvjet")):
         return "matmul"
     if any(s in k for s in ("memcpy", "memset", "copy")):
         return "copy"

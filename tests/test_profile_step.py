@@ -68,6 +68,7 @@ def test_loss_functions_are_named_in_the_compiled_hlo_and_mapped_to_their_parts(
 
 @pytest.mark.parametrize("kernel, kind", [
     ("sm90_xmma_gemm_bf16bf16_bf16f32", "matmul"), ("cutlass_80_tensorop_s1688gemm", "matmul"),
+    ("nvjet_sm90_tst_64x64_64x13_2x1_v_badd_bias_NNT", "matmul"),  # cuBLASLt on an H100
     ("sm90_xmma_fprop_implicit_gemm_bf16", "convolution"),
     ("cutlass_convolution_dgrad", "convolution"), ("convolve_common_engine", "convolution"),
     ("Memcpy DtoD", "copy"), ("loop_add_fusion", "other"), ("loop_convert_fusion", "other"),
