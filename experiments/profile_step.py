@@ -46,12 +46,13 @@ from twister_jax.envs.base import ActionSpec  # noqa: E402
 from twister_jax.world_model import Posterior  # noqa: E402
 
 # Coarse parts of the train step, by the first matching substring of an instruction's name
-# stack (in this order). `imagination` is the rollout's scan; its actor, prior and TSSM calls
-# are matched by it before their modules are. The loss functions are named by the
+# stack (in this order). `imagination` is the rollout, by the name scope that `imagine` runs
+# in (or by its scan's body, the name of jax 0.10); its actor, prior and TSSM calls are matched
+# by it before their modules are. The loss functions are named by the
 # `jax.named_scope` that each function of `twister_jax.losses` runs in; the actor-critic losses
 # come before the world model's, whose two-hot loss the critic's loss also calls.
 PARTS = (
-    ("imagination", ("while/body/closed_call",)),
+    ("imagination", ("imagination/", "while/body/closed_call")),
     ("augmentation", ("random_resized_crop",)),
     ("encoder", ("encoder", "WorldModel.encode")),
     ("decoder", ("decoder", "WorldModel.decode")),

@@ -58,41 +58,44 @@ def start_caches(posterior: Posterior, context: int) -> KVCache:
 
 def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, networks: Networks,
             horizon: int, discrete: bool, unroll: int = 1) -> Trajectory:
-    """Roll out `horizon` steps from all B*T posterior states with `lax.scan`."""
-    wm = networks.world_model
-    context = wm.config.context
-    apply = lambda method, *a: wm.apply({"params": wm_params}, *a, method=method)
-    policy = lambda feat: networks.actor.apply({"params": actor_params}, feat)
-    n = posterior.z.shape[0] * posterior.z.shape[1]
-    start = ImagineCarry(posterior.z.reshape(n, -1), posterior.h.reshape(n, -1),
-                         start_caches(posterior, context))
-    not_first = jnp.zeros((n,), bool)
-    # The rollout's noise in two draws before the scan, so that each step runs no PRNG kernels.
-    key_action, key_latent = jax.random.split(key)
-    c = wm.config
-    action_noise = dists.policy_noise(key_action, (horizon, n), wm.action_dim, discrete)
-    latent_noise = jax.random.gumbel(key_latent, (horizon, n, c.num_latents, c.num_classes))
+    """Roll out `horizon` steps from all B*T posterior states with `lax.scan`, under the name
+    scope `imagination` (so that a profile tells its kernels from the world-model pass's, with
+    the scan rolled or unrolled)."""
+    with jax.named_scope("imagination"):
+        wm = networks.world_model
+        context = wm.config.context
+        apply = lambda method, *a: wm.apply({"params": wm_params}, *a, method=method)
+        policy = lambda feat: networks.actor.apply({"params": actor_params}, feat)
+        n = posterior.z.shape[0] * posterior.z.shape[1]
+        start = ImagineCarry(posterior.z.reshape(n, -1), posterior.h.reshape(n, -1),
+                             start_caches(posterior, context))
+        not_first = jnp.zeros((n,), bool)
+        # The rollout's noise in two draws before the scan, so that each step runs no PRNG kernels.
+        key_action, key_latent = jax.random.split(key)
+        c = wm.config
+        action_noise = dists.policy_noise(key_action, (horizon, n), wm.action_dim, discrete)
+        latent_noise = jax.random.gumbel(key_latent, (horizon, n, c.num_latents, c.num_classes))
 
-    def step(carry: ImagineCarry, noise):
-        noise_action, noise_latent = noise
-        feat = jnp.concatenate([carry.z, carry.h.astype(carry.z.dtype)], axis=-1)
-        action = dists.policy_from_noise(policy(feat), noise_action, discrete)
-        h, cache = apply(WorldModel.step, carry.z, preprocess_action(action, discrete),
-                         not_first, carry.cache)
-        prior_logits = apply(WorldModel.prior, h)
-        z = flat(jax.lax.stop_gradient(dists.onehot_from_gumbel(prior_logits, noise_latent)))
-        return ImagineCarry(z, h, cache), (jnp.concatenate([z, h.astype(z.dtype)], -1), action)
+        def step(carry: ImagineCarry, noise):
+            noise_action, noise_latent = noise
+            feat = jnp.concatenate([carry.z, carry.h.astype(carry.z.dtype)], axis=-1)
+            action = dists.policy_from_noise(policy(feat), noise_action, discrete)
+            h, cache = apply(WorldModel.step, carry.z, preprocess_action(action, discrete),
+                             not_first, carry.cache)
+            prior_logits = apply(WorldModel.prior, h)
+            z = flat(jax.lax.stop_gradient(dists.onehot_from_gumbel(prior_logits, noise_latent)))
+            return ImagineCarry(z, h, cache), (jnp.concatenate([z, h.astype(z.dtype)], -1), action)
 
-    _, (feats, actions) = jax.lax.scan(step, start, (action_noise, latent_noise),
-                                       unroll=unroll)
-    feat0 = jnp.concatenate([start.z, start.h.astype(start.z.dtype)], axis=-1)
-    feat = jnp.concatenate([feat0[None], feats], axis=0)  # (H+1, N, F)
-    reward = losses.twohot_mean(apply(WorldModel.reward, feats), networks.bins)  # (H, N)
-    reward = jnp.concatenate([jnp.zeros_like(reward[:1]), reward], axis=0)
-    cont = (apply(WorldModel.cont, feats) > 0).astype(jnp.float32)  # the mode: p > 0.5
-    cont = jnp.concatenate([posterior.continues.reshape(1, n), cont], axis=0)
-    traj = Trajectory(feat, actions, reward, cont)
-    return jax.tree_util.tree_map(jax.lax.stop_gradient, traj)
+        _, (feats, actions) = jax.lax.scan(step, start, (action_noise, latent_noise),
+                                           unroll=unroll)
+        feat0 = jnp.concatenate([start.z, start.h.astype(start.z.dtype)], axis=-1)
+        feat = jnp.concatenate([feat0[None], feats], axis=0)  # (H+1, N, F)
+        reward = losses.twohot_mean(apply(WorldModel.reward, feats), networks.bins)  # (H, N)
+        reward = jnp.concatenate([jnp.zeros_like(reward[:1]), reward], axis=0)
+        cont = (apply(WorldModel.cont, feats) > 0).astype(jnp.float32)  # the mode: p > 0.5
+        cont = jnp.concatenate([posterior.continues.reshape(1, n), cont], axis=0)
+        traj = Trajectory(feat, actions, reward, cont)
+        return jax.tree_util.tree_map(jax.lax.stop_gradient, traj)
 
 
 def open_loop_predict(wm_params, networks: Networks, batch: Batch, cache: KVCache, context: int,
