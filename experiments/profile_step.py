@@ -107,6 +107,62 @@ def hlo_op_names(hlo_text: str) -> dict[str, str]:
     return {name: op for name, op in pattern.findall(hlo_text)}
 
 
+_NAME = re.compile(r"%([\w.\-]+)")
+_METADATA = re.compile(r",?\s*metadata=\{[^}]*\}")
+_HEADER = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_FUSION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*\sfusion\(.*)$")
+
+
+def kernel_groups(hlo_text: str) -> dict[str, tuple[str, ...]]:
+    """Fusion instruction -> every fusion instruction (itself included) that XLA would run with
+    the same kernel, from compiled HLO text.
+
+    XLA's GPU backend compiles one kernel for identical fusions (the same fused computation up
+    to names, kind, operand shapes and backend config) and names it after the first, so inside a
+    command buffer, where a kernel is known only by its name, its launches belong to any fusion
+    of the group. Fusions are keyed by their instruction line with the names, metadata and
+    called computations written out (names replaced by their order of appearance).
+    """
+    comps: dict[str, list[str]] = {}
+    current: list[str] | None = None
+    for line in hlo_text.splitlines():
+        if current is None:
+            header = _HEADER.match(line)
+            if header and not line.startswith((" ", "HloModule")):
+                current = comps.setdefault(header.group(1), [])
+        elif line.strip() == "}":
+            current = None
+        else:
+            current.append(line)
+    memo: dict[str, str] = {}
+
+    def normal(text: str) -> str:
+        order: dict[str, str] = {}
+
+        def sub(m: re.Match) -> str:
+            name = m.group(1)
+            if name in comps:
+                return "{" + fingerprint(name) + "}"
+            return "%" + order.setdefault(name, str(len(order)))
+
+        return _NAME.sub(sub, _METADATA.sub("", text))
+
+    def fingerprint(comp: str) -> str:
+        if comp not in memo:
+            memo[comp] = ""  # a recursive reference counts as empty
+            memo[comp] = "\n".join(normal(line.strip()) for line in comps[comp])
+        return memo[comp]
+
+    groups: dict[str, list[str]] = collections.defaultdict(list)
+    keys = {}
+    for line in hlo_text.splitlines():
+        m = _FUSION.match(line)
+        if m:
+            keys[m.group(1)] = normal(m.group(2))
+            groups[keys[m.group(1)]].append(m.group(1))
+    return {name: tuple(groups[key]) for name, key in keys.items()}
+
+
 def scope(op_name: str, depth: int) -> str:
     """The first `depth` components of a name stack, without the outer `jit(...)`."""
     parts = [p for p in op_name.split("/") if p]
@@ -194,20 +250,28 @@ def busy_ns(events: list[dict[str, Any]]) -> float:
     return total
 
 
-def instruction(ev: dict[str, Any], names: dict[str, str], by_kernel: dict[str, str]) -> str:
-    """The HLO instruction of a device event: its `hlo_op`, except for a kernel run inside a
-    command buffer (a CUDA graph: every kernel's `hlo_op` is the command buffer, which has no
-    metadata), whose instruction is the one the kernel is named after (XLA names a fusion's
-    kernel by the fusion, '.' and '-' written '_'; `by_kernel` maps those names back). Library
-    kernels (cuBLAS, cuDNN) of a command buffer keep its name."""
+def instructions(ev: dict[str, Any], names: dict[str, str], by_kernel: dict[str, str],
+                 shared: dict[str, tuple[str, ...]]) -> tuple[str, ...]:
+    """The HLO instructions a device event belongs to: its `hlo_op`, except for a kernel run
+    inside a command buffer (a CUDA graph: every kernel's `hlo_op` is the command buffer, which
+    has no metadata). Such a kernel is named after a fusion (XLA writes '.' and '-' as '_';
+    `by_kernel` maps those names back), and it belongs to one of the fusions that share that
+    kernel (`shared`, from `kernel_groups`), which one is not recorded. Library kernels (cuBLAS,
+    cuDNN) of a command buffer keep the command buffer's name."""
     if ev["op"] in names:
-        return ev["op"]
-    return by_kernel.get(ev["kernel"], ev["op"])
+        return (ev["op"],)
+    op = by_kernel.get(ev["kernel"], ev["op"])
+    return shared.get(op, (op,))
 
 
 def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, depth: int,
-              top: int) -> dict[str, Any]:
-    """Kernel milliseconds per step, grouped several ways."""
+              top: int, shared: dict[str, tuple[str, ...]] | None = None) -> dict[str, Any]:
+    """Kernel milliseconds per step, grouped several ways. A kernel of a command buffer that
+    several fusions share (`shared`, from `kernel_groups`) counts for each of them in equal parts
+    (exact when each runs it once a step, for the same time: the usual case, as the sharers have
+    the same shapes); `top_ops` gives each instruction's `shared_by`."""
+    shared = shared or {}
+
     def per_step_ms(ns: float) -> float:
         return ns / steps / 1e6
 
@@ -219,23 +283,24 @@ def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, d
     kernels: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     by_kernel = {re.sub(r"[.\-]", "_", name): name for name in names}
     for ev in events:
-        op = instruction(ev, names, by_kernel)
-        op_name = names.get(op, "")
-        d = ev["duration_ns"]
-        groups["by_scope"][f"{direction(op_name)}: {scope(op_name, depth)}"] += d
-        groups["by_part"][f"{part(op_name)} ({direction(op_name)})"] += d
-        groups["by_kind"][kind(ev["kernel"])] += d
-        groups["by_direction"][direction(op_name)] += d
-        ops[op] += d
-        counts[op] += 1
-        kernels[op][ev["kernel"]] += 1
+        members = instructions(ev, names, by_kernel, shared)
+        d = ev["duration_ns"] / len(members)
+        groups["by_kind"][kind(ev["kernel"])] += ev["duration_ns"]
+        for op in members:
+            op_name = names.get(op, "")
+            groups["by_scope"][f"{direction(op_name)}: {scope(op_name, depth)}"] += d
+            groups["by_part"][f"{part(op_name)} ({direction(op_name)})"] += d
+            groups["by_direction"][direction(op_name)] += d
+            ops[op] += d
+            counts[op] += 1 / len(members)
+            kernels[op][ev["kernel"]] += 1
     out: dict[str, Any] = {
         name: {k: round(per_step_ms(v), 4) for k, v in counter.most_common()}
         for name, counter in groups.items()}
     out["top_ops"] = [
         {"op": op, "ms_per_step": round(per_step_ms(ns), 4),
-         "launches_per_step": counts[op] / steps, "op_name": names.get(op, ""),
-         "kernel": kernels[op].most_common(1)[0][0][:160]}
+         "launches_per_step": counts[op] / steps, "shared_by": len(shared.get(op, (op,))),
+         "op_name": names.get(op, ""), "kernel": kernels[op].most_common(1)[0][0][:160]}
         for op, ns in ops.most_common(top)]
     return out
 
@@ -278,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     compiled = jitted.lower(state, data, keys[0]).compile()
     compile_s = time.perf_counter() - start
-    names = hlo_op_names(compiled.as_text())
+    hlo = compiled.as_text()
+    names, shared = hlo_op_names(hlo), kernel_groups(hlo)
     print(f"compiled in {compile_s:.1f} s; {len(names)} named instructions", flush=True)
     if args.compile_only:
         return 0
@@ -325,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
         "kernels_per_step": len(events) / args.steps,
         "lines": sorted({f"{e['plane']} {e['line']}" for e in events}),
         "planes": plane_summary(paths[0]),
-        **summarise(events, names, args.steps, args.depth, args.top),
+        **summarise(events, names, args.steps, args.depth, args.top, shared),
     }
     result["idle_fraction"] = 1.0 - result["busy_ms_per_step"] / result["traced_wall_ms"]
     print(f"traced step {result['traced_wall_ms']:.2f} ms: device busy "

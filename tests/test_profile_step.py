@@ -117,3 +117,71 @@ def test_kernels_of_a_command_buffer_are_attributed_to_the_fusions_they_are_name
     assert out["by_part"] == {"decoder (backward)": 3.0, "other (forward)": 1.0}
     assert [(op["op"], op["ms_per_step"]) for op in out["top_ops"]] == [
         ("fusion.12", 3.0), ("command_buffer_7", 1.0)]
+
+
+SHARED_HLO = """
+HloModule jit_update, entry_computation_layout={()->()}
+
+%fused_a (param_0: bf16[4,8]) -> bf16[4,8] {
+  %param_0 = bf16[4,8]{1,0} parameter(0)
+  ROOT %neg.1 = bf16[4,8]{1,0} negate(%param_0)
+}
+
+%fused_b (param_0.7: bf16[4,8]) -> bf16[4,8] {
+  %param_0.7 = bf16[4,8]{1,0} parameter(0)
+  ROOT %neg.9 = bf16[4,8]{1,0} negate(%param_0.7), metadata={op_name="x"}
+}
+
+%fused_c (param_0.2: bf16[4,8]) -> bf16[4,8] {
+  %param_0.2 = bf16[4,8]{1,0} parameter(0)
+  ROOT %abs.1 = bf16[4,8]{1,0} abs(%param_0.2)
+}
+
+ENTRY %main.1 (p: bf16[4,8]) -> bf16[4,8] {
+  %p = bf16[4,8]{1,0} parameter(0)
+  %loop_negate_fusion = bf16[4,8]{1,0} fusion(bf16[4,8]{1,0} %p), kind=kLoop, calls=%fused_a, metadata={op_name="jit(update)/jvp(WorldModel.observe)/tssm.observe/neg"}
+  %loop_negate_fusion.1 = bf16[4,8]{1,0} fusion(bf16[4,8]{1,0} %loop_negate_fusion), kind=kLoop, calls=%fused_b, metadata={op_name="jit(update)/imagination/tssm.step/neg"}
+  %loop_abs_fusion = bf16[4,8]{1,0} fusion(bf16[4,8]{1,0} %loop_negate_fusion.1), kind=kLoop, calls=%fused_c, metadata={op_name="jit(update)/imagination/tssm.step/abs"}
+  ROOT %loop_negate_fusion.2 = bf16[4,8]{1,0} fusion(bf16[4,8]{1,0} %loop_abs_fusion), kind=kInput, calls=%fused_b, metadata={op_name="jit(update)/decoder/neg"}
+}
+"""
+
+
+def test_kernel_groups_are_fusions_equal_up_to_names_and_metadata():
+    groups = profile_step.kernel_groups(SHARED_HLO)
+    pair = ("loop_negate_fusion", "loop_negate_fusion.1")
+    assert groups == {pair[0]: pair, pair[1]: pair,
+                      "loop_abs_fusion": ("loop_abs_fusion",),  # another computation
+                      "loop_negate_fusion.2": ("loop_negate_fusion.2",)}  # another kind
+
+
+def test_a_shared_kernel_of_a_command_buffer_counts_for_each_of_its_fusions():
+    names = profile_step.hlo_op_names(SHARED_HLO)
+    shared = profile_step.kernel_groups(SHARED_HLO)
+    events = [{"kernel": "loop_negate_fusion", "op": "command_buffer_3", "duration_ns": 2e6}
+              for _ in range(2)]  # one launch for each of the pair, on one step
+    events.append({"kernel": "loop_abs_fusion", "op": "command_buffer_3", "duration_ns": 1e6})
+    out = profile_step.summarise(events, names, steps=1, depth=2, top=5, shared=shared)
+    assert out["by_part"] == {"imagination (forward)": 3.0, "tssm (forward)": 2.0}
+    assert out["by_kind"] == {"other": 5.0}
+    top = {op["op"]: (op["ms_per_step"], op["launches_per_step"], op["shared_by"])
+           for op in out["top_ops"]}
+    assert top == {"loop_negate_fusion": (2.0, 1.0, 2), "loop_negate_fusion.1": (2.0, 1.0, 2),
+                   "loop_abs_fusion": (1.0, 1.0, 1)}
+    # Without the groups every launch went to the fusion the kernel is named after.
+    out = profile_step.summarise(events, names, steps=1, depth=2, top=5)
+    assert out["by_part"] == {"tssm (forward)": 4.0, "imagination (forward)": 1.0}
+
+
+def test_kernel_groups_of_a_compiled_module():
+    """On a real compiled module every fusion is in its own group, and the groups are closed."""
+    def f(x, y):
+        return jnp.sin(x) * 2 + 1, jnp.cos(y).sum()
+
+    x = jnp.ones((64, 64))
+    hlo = jax.jit(f).lower(x, x).compile().as_text()
+    groups = profile_step.kernel_groups(hlo)
+    assert groups
+    for name, group in groups.items():
+        assert name in group
+        assert all(groups[other] == group for other in group)
