@@ -19,6 +19,7 @@ from twister_jax.envs.base import ActionSpec
 from twister_jax.info import component_counts, count
 from twister_jax.networks import WorldModel, make_networks
 from twister_jax.networks.heads import CPCHeads
+from twister_jax.networks.vision import StridedConvTranspose, dense_init
 from twister_jax.world_model import flat
 
 
@@ -235,6 +236,47 @@ def test_cpc_heads_gradient_equals_dense_heads(step):
     for g, v in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
         assert np.abs(v).max() > 0
         np.testing.assert_allclose(g, v, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("cin,cout", [(32, 3), (3, 32), (16, 8)])
+def test_strided_conv_transpose_equals_flax(cin, cout):
+    """StridedConvTranspose, jitted and not, gives nn.ConvTranspose's output and gradients
+    (w.r.t. the input and every parameter) with the same parameters, which have the same names,
+    shapes and initial values."""
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(2, 8, 6, cin)), jnp.float32)  # a non-square image
+    new = StridedConvTranspose(cout, use_bias=True)
+    old = nn.ConvTranspose(cout, (4, 4), strides=(2, 2), padding=((2, 2), (2, 2)),
+                           kernel_init=dense_init)
+    params = new.init(jax.random.PRNGKey(1), x)
+    chex.assert_trees_all_equal(params, old.init(jax.random.PRNGKey(1), x))
+    # A non-zero bias, so that its gradient and its addition are checked too.
+    params = jax.tree_util.tree_map(lambda p: p + 0.1 * rng.normal(size=p.shape), params)
+    w = jnp.asarray(rng.normal(size=(2, 16, 12, cout)), jnp.float32)
+
+    def scalar(module, p, x):
+        return jnp.sum(w * module.apply(p, x))
+
+    want = old.apply(params, x)
+    chex.assert_shape(want, (2, 16, 12, cout))
+    for fn in (new.apply, jax.jit(new.apply)):
+        np.testing.assert_allclose(fn(params, x), want, rtol=1e-5, atol=1e-5)
+    want_grad = jax.grad(lambda p, x: scalar(old, p, x), (0, 1))(params, x)
+    got_grad = jax.jit(jax.grad(lambda p, x: scalar(new, p, x), (0, 1)))(params, x)
+    chex.assert_trees_all_equal_shapes(got_grad, want_grad)
+    for g, v in zip(jax.tree_util.tree_leaves(got_grad), jax.tree_util.tree_leaves(want_grad),
+                    strict=True):
+        np.testing.assert_allclose(g, v, rtol=1e-4, atol=1e-4)
+
+
+def test_strided_conv_transpose_bfloat16():
+    """In bfloat16 the output is bfloat16 and within bfloat16 rounding of the float32 one."""
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 8, 8, 32)), jnp.float32)
+    params = StridedConvTranspose(3).init(jax.random.PRNGKey(1), x)
+    got = StridedConvTranspose(3, dtype=jnp.bfloat16).apply(params, x)
+    chex.assert_type(got, jnp.bfloat16)
+    want = StridedConvTranspose(3).apply(params, x)
+    np.testing.assert_allclose(np.asarray(got, np.float32), want, rtol=0.05, atol=0.05)
 
 
 def test_paper_parameter_counts():

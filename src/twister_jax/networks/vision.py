@@ -1,14 +1,68 @@
-"""Convolutional encoder and decoder of 64x64 RGB observations (channels last)."""
+"""Convolutional encoder and decoder of 64x64 RGB observations (channels last).
+
+The decoder's transposed convolutions (kernel 4, stride 2, padding 1) are computed as dense
+2 x 2 convolutions with four times the output channels, followed by a depth-to-space
+interleave of the four output phases (`StridedConvTranspose`). The result and the parameters
+(a `kernel` [4, 4, in, out] under the names `ConvTranspose_i`) are those of `nn.ConvTranspose`,
+but the convolution has no stride-dilated input, and its gradient is not a strided convolution
+with 3 input channels: on an H100 in bfloat16 that input gradient of `nn.ConvTranspose`'s last
+layer took 2.1 ms of a 26 ms train step in cuDNN (experiments/README.md).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 # Hidden weights: truncated normal, fan-average (the original's initialiser).
 dense_init = nn.initializers.variance_scaling(1.0, "fan_avg", "truncated_normal")
+
+
+def _conv2x2(x: jnp.ndarray, kernel: jnp.ndarray) -> jnp.ndarray:
+    """VALID 2 x 2 convolution, NHWC x HWIO, with both channel counts padded with zeros to a
+    multiple of 8 (the tensor-core tile) and the padded outputs dropped."""
+    cin, cout = kernel.shape[2:]
+    pin, pout = -cin % 8, -cout % 8
+    if pin:
+        x = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, pin)))
+    kernel = jnp.pad(kernel, ((0, 0), (0, 0), (0, pin), (0, pout)))
+    out = jax.lax.conv_general_dilated(x, kernel, (1, 1), "VALID",
+                                       dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return out[..., :cout] if pout else out
+
+
+class StridedConvTranspose(nn.Module):
+    """`nn.ConvTranspose(features, (4, 4), strides=(2, 2), padding=2)` (PyTorch's
+    `ConvTranspose2d(k=4, s=2, p=1)`), [N, H, W, C] -> [N, 2H, 2W, features].
+
+    Output row 2i + a (phase a in {0, 1}) sums input rows i - 1 + a + t with kernel row
+    2t + a, t in {0, 1}: one 2 x 2 convolution of the input padded by 1 gives all four phases
+    (a, b) as 4 * features channels at [N, H + 1, W + 1], and phase (a, b) of output (i, j)
+    is its value at (i + a, j + b).
+    """
+
+    features: int
+    use_bias: bool = False
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        n, h, w, c = x.shape
+        f = self.features
+        kernel = self.param("kernel", dense_init, (4, 4, c, f))
+        x = jnp.pad(x.astype(self.dtype), ((0, 0), (1, 1), (1, 1), (0, 0)))
+        k = kernel.reshape(2, 2, 2, 2, c, f).transpose(0, 2, 4, 1, 3, 5)  # (t, t', c, a, b, f)
+        out = _conv2x2(x, k.reshape(2, 2, c, 4 * f).astype(self.dtype))
+        out = out.reshape(n, h + 1, w + 1, 2, 2, f)
+        rows = [jnp.stack([out[:, a:a + h, b:b + w, a, b] for b in (0, 1)], axis=3)
+                for a in (0, 1)]  # each [N, H, W, 2 (b), f]
+        y = jnp.stack(rows, axis=2).reshape(n, 2 * h, 2 * w, f)  # (N, H, a, W, b, f)
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (f,)).astype(self.dtype)
+        return y
 
 
 def preprocess_obs(obs: jnp.ndarray, dtype=jnp.float32) -> jnp.ndarray:
@@ -45,8 +99,9 @@ class Encoder(nn.Module):
 class Decoder(nn.Module):
     """z_t [..., L * C] -> reconstruction [..., 64, 64, 3] on the [-0.5, 0.5] pixel scale.
 
-    Linear -> 4 x 4 x 256, then transposed convolutions (kernel 4, stride 2, padding 1) with
-    LayerNorm + SiLU, 4 -> 8 -> 16 -> 32, and a last one to 3 channels at 64 x 64.
+    Linear -> 4 x 4 x 256, then transposed convolutions (kernel 4, stride 2, padding 1;
+    `StridedConvTranspose`) with LayerNorm + SiLU, 4 -> 8 -> 16 -> 32, and a last one (with a
+    bias) to 3 channels at 64 x 64.
     """
 
     channels: Sequence[int]
@@ -62,13 +117,9 @@ class Decoder(nn.Module):
         x = z.reshape((-1, z.shape[-1])).astype(self.dtype)
         x = nn.Dense(base * base * chans[0], kernel_init=dense_init, dtype=self.dtype)(x)
         x = x.reshape((-1, base, base, chans[0]))  # (N, 4, 4, 256)
-        # PyTorch's ConvTranspose2d(k=4, s=2, p=1) is a dilated convolution padded by k - 1 - p.
-        pad = ((2, 2), (2, 2))
-        for ch in chans[1:]:
-            x = nn.ConvTranspose(ch, (4, 4), strides=(2, 2), padding=pad, use_bias=False,
-                                 kernel_init=dense_init, dtype=self.dtype)(x)
+        for i, ch in enumerate(chans[1:]):
+            x = StridedConvTranspose(ch, False, self.dtype, name=f"ConvTranspose_{i}")(x)
             x = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)(x)
             x = nn.silu(x).astype(self.dtype)
-        x = nn.ConvTranspose(3, (4, 4), strides=(2, 2), padding=pad, kernel_init=dense_init,
-                             dtype=self.dtype)(x)
+        x = StridedConvTranspose(3, True, self.dtype, name=f"ConvTranspose_{len(chans) - 1}")(x)
         return x.reshape(lead + x.shape[1:]).astype(jnp.float32)
