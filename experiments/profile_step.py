@@ -26,6 +26,7 @@ import argparse
 import collections
 import datetime
 import glob
+import hashlib
 import json
 import pathlib
 import re
@@ -150,7 +151,8 @@ def kernel_groups(hlo_text: str) -> dict[str, tuple[str, ...]]:
     def fingerprint(comp: str) -> str:
         if comp not in memo:
             memo[comp] = ""  # a recursive reference counts as empty
-            memo[comp] = "\n".join(normal(line.strip()) for line in comps[comp])
+            body = "\n".join(normal(line.strip()) for line in comps[comp])
+            memo[comp] = hashlib.sha1(body.encode()).hexdigest()[:16]
         return memo[comp]
 
     groups: dict[str, list[str]] = collections.defaultdict(list)
