@@ -174,7 +174,8 @@ def test_a_shared_kernel_of_a_command_buffer_counts_for_each_of_its_fusions():
 
 
 def test_kernel_groups_of_a_compiled_module():
-    """On a real compiled module every fusion is in its own group, and the groups are closed."""
+    """On a real compiled module each fusion belongs to its own group, and every member of a group
+    has that same group."""
     def f(x, y):
         return jnp.sin(x) * 2 + 1, jnp.cos(y).sum()
 
