@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+# One CPU device, and LLVM -O1: most tests are bound by compilation, and -O1 compiles their
+# programs faster than the default -O2 for slightly slower steps (test_learning's fixed-batch
+# test: 75 s against 105 s on 2 cores). Subprocesses that the tests start inherit both.
+_flags = os.environ.get("XLA_FLAGS", "")
+for _flag in ("--xla_force_host_platform_device_count=1", "--xla_backend_optimization_level=1"):
+    if _flag.split("=")[0] not in _flags:
+        _flags = f"{_flags} {_flag}".strip()
+os.environ["XLA_FLAGS"] = _flags
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -25,9 +25,7 @@ STRINGS = ("device", "backend", "jax_version", "preset", "command", "date")
 @pytest.mark.slow(seconds=140)
 def test_bench_quick_writes_its_json(tmp_path):
     out = tmp_path / "b.json"
-    # LLVM -O1 compiles the debug steps about a quarter faster than -O2 for slightly slower steps.
-    xla_flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
-    env = dict(os.environ, MUJOCO_GL="egl", XLA_FLAGS=xla_flags,
+    env = dict(os.environ, MUJOCO_GL="egl",  # XLA_FLAGS as conftest sets them
                PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT / "src"),
                                                         os.environ.get("PYTHONPATH")])))
     proc = subprocess.run(
