@@ -293,11 +293,28 @@ def test_paper_parameter_counts():
     assert count(state.critic_params) == 1_181_439
 
 
-@pytest.mark.slow(seconds=70)
+PAPER_SMALL_BATCH = dataclasses.replace(AgentConfig(), batch_size=2, seq_len=16)
+
+
+def test_paper_train_step_traces():
+    """The paper's agent, whole, on a 2 x 16 batch: its train step traces and gives back a state
+    of the same structure, shapes and dtypes, and scalar float32 metrics (compiling and running
+    it on a CPU is the next test, in `make test-all`)."""
+    agent = make_agent(PAPER_SMALL_BATCH, ActionSpec(True, 6))
+    state = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
+    batch = random_batch(np.random.default_rng(0), 2, 16, 6)
+    new_state, metrics = jax.eval_shape(agent.update, state, batch, jax.random.PRNGKey(1))
+    leaves = lambda tree: [(x.shape, x.dtype) for x in jax.tree_util.tree_leaves(tree)]
+    assert jax.tree_util.tree_structure(new_state) == jax.tree_util.tree_structure(state)
+    assert leaves(new_state) == leaves(state)
+    assert metrics and all(m.shape == () and m.dtype == jnp.float32 for m in metrics.values())
+
+
+@pytest.mark.extra  # about 150 s on 2 cores, nearly all of it compilation
 def test_paper_train_step_runs_on_cpu():
     """The paper's agent, whole, on a 2 x 16 batch: it compiles, runs and moves every network
     (world model, actor, critic and the slow critic)."""
-    config = dataclasses.replace(AgentConfig(), batch_size=2, seq_len=16)
+    config = PAPER_SMALL_BATCH
     agent = make_agent(config, ActionSpec(True, 6))
     state = agent.init(jax.random.PRNGKey(0))
     names = ("wm_params", "actor_params", "critic_params", "slow_critic_params")
