@@ -21,6 +21,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from conftest import TEST_OPT_FLAG
 
 from twister_jax import train
 from twister_jax.agent import make_agent
@@ -129,13 +130,19 @@ CATCH_RUNS = pytest.mark.xdist_group("catch-runs")
 
 
 @CATCH_RUNS
-@pytest.mark.slow(seconds=130)
-def test_debug_preset_learns_catch(tmp_path):
-    """`make train` on a CPU: the debug preset from scratch, as is."""
+@pytest.mark.slow(seconds=230)
+def test_debug_preset_learns_catch(tmp_path, session_compilation_cache):
+    """`make train` on a CPU: the debug preset from scratch, as is, in its own process with
+    XLA's default optimisation level (the tests' -O1 makes its 1,200 updates a quarter slower)."""
+    env = cli_env(session_compilation_cache)
+    env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(TEST_OPT_FLAG, "").strip()
     start = time.monotonic()
-    final = train.train(train.parse_config(["--env", "builtin:catch",
-                                            "--logdir", str(tmp_path / "run")]))
+    proc = subprocess.run([sys.executable, "-m", "twister_jax.train", "--env", "builtin:catch",
+                           "--logdir", str(tmp_path / "run")], env=env, capture_output=True,
+                          text=True, timeout=CLI_TIMEOUT)
     minutes = (time.monotonic() - start) / 60
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    final = json.loads((tmp_path / "run" / "final.json").read_text())
     scores = read_jsonl(tmp_path / "run" / "scores.jsonl")
     print(f"catch, debug preset: {minutes:.1f} min, greedy returns "
           f"{[(row['step'], row['return_mean']) for row in scores]}")
