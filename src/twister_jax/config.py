@@ -260,7 +260,7 @@ def dmc(env: str = "dmc:walker_run") -> TrainConfig:
 
 
 def debug(env: str = "builtin:catch") -> TrainConfig:
-    """About 2.5 minutes on 2 CPU cores: the debug agent, 1 update per agent step on batches of
+    """About 4 minutes on 2 CPU cores: the debug agent, 1 update per agent step on batches of
     4 x 8 (on a CPU more updates beat bigger batches; catch episodes last 3 steps), 1,200 steps.
     On builtin:catch the greedy return goes from the random policy's -0.5 to about +1."""
     dmc_like = env.startswith("dmc:")
