@@ -21,7 +21,8 @@ from twister_jax.world_model import shift_right, world_model_loss
 
 @pytest.mark.slow(seconds=90)
 def test_world_model_loss_halves_on_a_fixed_batch():
-    """200 debug-size updates on one batch of 4 x 8 moving-dot frames (the debug preset's)."""
+    """60 debug-size updates on one batch of 4 x 8 moving-dot frames (the debug preset's): the
+    loss falls to about a fifth by then."""
     config = dataclasses.replace(debug_agent(), batch_size=4, seq_len=8)
     agent = make_agent(config, ActionSpec(True, NUM_ACTIONS))
     params = agent.init(jax.random.PRNGKey(0)).wm_params
@@ -36,7 +37,7 @@ def test_world_model_loss_halves_on_a_fixed_batch():
         return optax.apply_updates(params, updates), opt_state, loss
 
     history = []
-    for i in range(200):
+    for i in range(60):
         params, opt_state, loss = step(params, opt_state, jax.random.PRNGKey(i))
         history.append(float(loss))
     first, last = np.mean(history[:5]), np.mean(history[-5:])
