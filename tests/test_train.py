@@ -139,7 +139,7 @@ def test_debug_preset_learns_catch(tmp_path, session_compilation_cache):
     start = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "twister_jax.train", "--env", "builtin:catch",
                            "--logdir", str(tmp_path / "run")], env=env, capture_output=True,
-                          text=True, timeout=CLI_TIMEOUT)
+                          text=True, timeout=4 * CLI_TIMEOUT)  # 5 to 7 min here under load
     minutes = (time.monotonic() - start) / 60
     assert proc.returncode == 0, proc.stderr[-3000:]
     final = json.loads((tmp_path / "run" / "final.json").read_text())
