@@ -56,16 +56,21 @@ def tiny_args(**overrides) -> list[str]:
 # session's, see conftest.py).
 
 
-def run_cli(module: str, args: list[str], cache: Path,
-            timeout: float = CLI_TIMEOUT) -> subprocess.CompletedProcess:
-    """`python -m twister_jax.<module> args` with the session's compilation cache."""
+def run_cli(module: str, args: list[str], cache: Path, timeout: float = CLI_TIMEOUT,
+            test_opt: bool = True) -> subprocess.CompletedProcess:
+    """`python -m twister_jax.<module> args` with the session's compilation cache (and, unless
+    `test_opt` is False, the tests' -O1)."""
     return subprocess.run([sys.executable, "-m", f"twister_jax.{module}", *args],
-                          env=cli_env(cache), capture_output=True, text=True, timeout=timeout)
+                          env=cli_env(cache, test_opt), capture_output=True, text=True,
+                          timeout=timeout)
 
 
-def cli_env(cache: Path) -> dict[str, str]:
-    return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "MUJOCO_GL": "egl"}
+def cli_env(cache: Path, test_opt: bool = True) -> dict[str, str]:
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "MUJOCO_GL": "egl"}
+    if not test_opt:  # XLA's default optimisation level, as outside the tests
+        env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(TEST_OPT_FLAG, "").strip()
+    return env
 
 
 def tiny_run(tmp_path_factory) -> Path:
@@ -134,12 +139,10 @@ CATCH_RUNS = pytest.mark.xdist_group("catch-runs")
 def test_debug_preset_learns_catch(tmp_path, session_compilation_cache):
     """`make train` on a CPU: the debug preset from scratch, as is, in its own process with
     XLA's default optimisation level (the tests' -O1 makes its 1,200 updates a quarter slower)."""
-    env = cli_env(session_compilation_cache)
-    env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(TEST_OPT_FLAG, "").strip()
     start = time.monotonic()
-    proc = subprocess.run([sys.executable, "-m", "twister_jax.train", "--env", "builtin:catch",
-                           "--logdir", str(tmp_path / "run")], env=env, capture_output=True,
-                          text=True, timeout=4 * CLI_TIMEOUT)  # 5 to 7 min here under load
+    proc = run_cli("train", ["--env", "builtin:catch", "--logdir", str(tmp_path / "run")],
+                   session_compilation_cache, timeout=4 * CLI_TIMEOUT,  # 5 to 7 min here
+                   test_opt=False)
     minutes = (time.monotonic() - start) / 60
     assert proc.returncode == 0, proc.stderr[-3000:]
     final = json.loads((tmp_path / "run" / "final.json").read_text())
