@@ -6,8 +6,9 @@ import os
 
 # One CPU device, and LLVM -O1: most tests are bound by compilation, and -O1 compiles their
 # programs faster than the default -O2 for slightly slower steps (test_learning's fixed-batch
-# test: 75 s against 105 s on 2 cores). Subprocesses that the tests start inherit both (but the
-# catch learning run of test_train.py, which runs as `make train` does).
+# test: 75 s against 105 s on 2 cores). Subprocesses that the tests start inherit both, but the
+# CLI runs of test_train.py and test_evaluate.py, which run at the default -O2 as `make train`
+# does (see cli_env there).
 TEST_OPT_FLAG = "--xla_backend_optimization_level=1"
 _flags = os.environ.get("XLA_FLAGS", "")
 for _flag in ("--xla_force_host_platform_device_count=1", TEST_OPT_FLAG):

@@ -56,20 +56,21 @@ def tiny_args(**overrides) -> list[str]:
 # session's, see conftest.py).
 
 
-def run_cli(module: str, args: list[str], cache: Path, timeout: float = CLI_TIMEOUT,
-            test_opt: bool = True) -> subprocess.CompletedProcess:
-    """`python -m twister_jax.<module> args` with the session's compilation cache (and, unless
-    `test_opt` is False, the tests' -O1)."""
+def run_cli(module: str, args: list[str], cache: Path,
+            timeout: float = CLI_TIMEOUT) -> subprocess.CompletedProcess:
+    """`python -m twister_jax.<module> args` with the session's compilation cache."""
     return subprocess.run([sys.executable, "-m", f"twister_jax.{module}", *args],
-                          env=cli_env(cache, test_opt), capture_output=True, text=True,
-                          timeout=timeout)
+                          env=cli_env(cache), capture_output=True, text=True, timeout=timeout)
 
 
-def cli_env(cache: Path, test_opt: bool = True) -> dict[str, str]:
+def cli_env(cache: Path) -> dict[str, str]:
+    """The environment of a CLI process: the session's compilation cache, and XLA's default
+    optimisation level as outside the tests. The catch learning run needs -O2 (see below), and
+    the tiny runs then load its programs from the cache instead of compiling their own at -O1
+    (a cold tiny run takes 70 s here at either level, a warm one 25 s)."""
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "MUJOCO_GL": "egl"}
-    if not test_opt:  # XLA's default optimisation level, as outside the tests
-        env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(TEST_OPT_FLAG, "").strip()
+    env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(TEST_OPT_FLAG, "").strip()
     return env
 
 
@@ -129,8 +130,9 @@ LEARNED_RETURN = 0.5
 
 
 # The tests below that train the debug agent on catch (in process or not) run on one worker, in
-# one group with test_evaluate.py, so that they compile its programs once, and the tiny run is
-# trained once.
+# one group with test_evaluate.py, so that the tiny run is trained once, and the CLI runs compile
+# the debug agent's programs once (the learning run, the group's first test, compiles them) and
+# the in-process runs once more (at the tests' -O1).
 CATCH_RUNS = pytest.mark.xdist_group("catch-runs")
 
 
@@ -141,8 +143,7 @@ def test_debug_preset_learns_catch(tmp_path, session_compilation_cache):
     XLA's default optimisation level (the tests' -O1 makes its 1,200 updates a quarter slower)."""
     start = time.monotonic()
     proc = run_cli("train", ["--env", "builtin:catch", "--logdir", str(tmp_path / "run")],
-                   session_compilation_cache, timeout=4 * CLI_TIMEOUT,  # 5 to 7 min here
-                   test_opt=False)
+                   session_compilation_cache, timeout=4 * CLI_TIMEOUT)  # 5 to 7 min here
     minutes = (time.monotonic() - start) / 60
     assert proc.returncode == 0, proc.stderr[-3000:]
     final = json.loads((tmp_path / "run" / "final.json").read_text())
