@@ -600,6 +600,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         learning = timed("learning", bench_learning, agent, args, rng)
         peak = peak_memory_gb()  # the micro-benchmarks only: train_step dominates
+        # Already in the log, should a later section not finish (the JSON is written at the end).
+        print(f"  train_step {learning['train_step_ms']:.4g} ms, wm {learning['wm_step_ms']:.4g} "
+              f"ms, ac {learning['ac_step_ms']:.4g} ms, policy x1 "
+              f"{learning['policy_step_ms']['1']:.4g} ms, compile {learning['compile_s']:.4g} s"
+              + ("" if peak is None else f", peak memory {peak:.3g} GiB"), flush=True)
         rates, env_errors = timed("envs", bench_envs, args)
         eval_env = timed("eval env", bench_eval_env, args)
         training = timed("training", bench_training, agent_cfg, args)
