@@ -1,7 +1,7 @@
 """The jit boundaries: the training state, `train_step` and the policy step for acting.
 
     agent = make_agent(config, action_spec)
-    state = agent.init(key)
+    state = agent.init(key)                                     # jitted
     state, metrics = agent.train_step(state, batch, key)        # jitted, state donated
     action, pstate = agent.policy_step(state.wm_params, state.actor_params, pstate, obs,
                                        is_first, key, greedy=False)
@@ -62,14 +62,23 @@ class Agent:
     def discrete(self) -> bool:
         return self.action_spec.discrete
 
-    def init(self, key: jax.Array) -> TrainState:
-        wm, actor, critic = init_params(self.networks, key)
-        return TrainState(
-            wm_params=wm, actor_params=actor, critic_params=critic,
-            slow_critic_params=jax.tree_util.tree_map(jnp.copy, critic),
-            wm_opt_state=self.wm_opt.init(wm), actor_opt_state=self.actor_opt.init(actor),
-            critic_opt_state=self.critic_opt.init(critic),
-            return_scale=jnp.zeros((), jnp.float32), step=jnp.zeros((), jnp.int32))
+    @functools.cached_property
+    def init(self):
+        """Jitted: key -> a fresh TrainState. One compiled program rather than Flax's op-by-op
+        initialisation of every parameter (the debug agent on a CPU: 9 against 23 s, compilation
+        included). The values are those of the eager initialisation up to float32 rounding
+        (XLA fuses the initialisers' arithmetic)."""
+
+        def init(key: jax.Array) -> TrainState:
+            wm, actor, critic = init_params(self.networks, key)
+            return TrainState(
+                wm_params=wm, actor_params=actor, critic_params=critic,
+                slow_critic_params=jax.tree_util.tree_map(jnp.copy, critic),
+                wm_opt_state=self.wm_opt.init(wm), actor_opt_state=self.actor_opt.init(actor),
+                critic_opt_state=self.critic_opt.init(critic),
+                return_scale=jnp.zeros((), jnp.float32), step=jnp.zeros((), jnp.int32))
+
+        return jax.jit(init)
 
     def initial_policy_state(self, num_envs: int) -> PolicyState:
         """An empty cache (nothing valid); the first observation must have is_first set."""
