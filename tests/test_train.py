@@ -67,7 +67,7 @@ def cli_env(cache: Path) -> dict[str, str]:
     """The environment of a CLI process: the session's compilation cache, and XLA's default
     optimisation level as outside the tests. The catch learning run needs -O2 (see below), and
     the tiny runs then load its programs from the cache instead of compiling their own at -O1
-    (a cold tiny run takes 70 s here at either level, a warm one 25 s)."""
+    (a tiny run on 2 cores: 53 s with a cold cache, 19 s with a warm one)."""
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "MUJOCO_GL": "egl"}
     env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(TEST_OPT_FLAG, "").strip()
