@@ -22,6 +22,9 @@ NUMBERS = ("train_step_ms", "wm_step_ms", "ac_step_ms", "compile_s", "agent_step
 STRINGS = ("device", "backend", "jax_version", "preset", "command", "date")
 
 
+# Not in `make test` (about 150 s on 2 cores alone, twice that beside the other tests, nearly all
+# of it compiling the debug agent's steps at 8 x 16): `make test-all` runs it, as before a GPU run.
+@pytest.mark.extra
 @pytest.mark.slow(seconds=140)
 def test_bench_quick_writes_its_json(tmp_path):
     out = tmp_path / "b.json"
