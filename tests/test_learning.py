@@ -9,37 +9,30 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from synthetic import NUM_ACTIONS, moving_dot_batch, moving_dot_latents
+from synthetic import NUM_ACTIONS, moving_dot_batch, moving_dot_latents, world_model_trainer
 
 from twister_jax import losses
 from twister_jax.agent import adam, make_agent
 from twister_jax.config import debug_agent
 from twister_jax.envs.base import ActionSpec
 from twister_jax.networks import WorldModel
-from twister_jax.world_model import shift_right, world_model_loss
+from twister_jax.world_model import shift_right
 
 
+@pytest.mark.xdist_group("wm-steps")  # with test_precision.py: one float32 step between them
 @pytest.mark.slow(seconds=90)
 def test_world_model_loss_halves_on_a_fixed_batch():
     """60 debug-size updates on one batch of 4 x 8 moving-dot frames (the debug preset's): the
     loss falls to about a fifth by then."""
-    config = dataclasses.replace(debug_agent(), batch_size=4, seq_len=8)
-    agent = make_agent(config, ActionSpec(True, NUM_ACTIONS))
+    config, agent, step = world_model_trainer()
     params = agent.init(jax.random.PRNGKey(0)).wm_params
     opt_state = agent.wm_opt.init(params)
     batch = moving_dot_batch(np.random.default_rng(0), config.batch_size, config.seq_len)
 
-    @jax.jit
-    def step(params, opt_state, key):
-        grad_fn = jax.value_and_grad(world_model_loss, has_aux=True)
-        (loss, _), grads = grad_fn(params, batch, key, agent.networks, config, True)
-        updates, opt_state = agent.wm_opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss
-
     history = []
     for i in range(60):
-        params, opt_state, loss = step(params, opt_state, jax.random.PRNGKey(i))
-        history.append(float(loss))
+        params, opt_state, metrics = step(params, opt_state, batch, jax.random.PRNGKey(i))
+        history.append(float(metrics["wm/loss"]))
     first, last = np.mean(history[:5]), np.mean(history[-5:])
     assert np.isfinite(history).all()
     assert last < 0.5 * first, (first, last)

@@ -2,18 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import numpy as np
-import optax
 import pytest
-from synthetic import NUM_ACTIONS, moving_dot_batch
-
-from twister_jax.agent import make_agent
-from twister_jax.config import debug_agent
-from twister_jax.envs.base import ActionSpec
-from twister_jax.world_model import world_model_loss
+from synthetic import moving_dot_batch, world_model_trainer
 
 # The stated tolerance, over a sequence of updates on the same batches, keys and initial
 # parameters: every world-model loss term within 2% of float32 plus 0.03 nats. The floor matters
@@ -24,19 +16,9 @@ TERMS = ("wm/loss", "wm/reconstruction", "wm/reward", "wm/continue", "wm/kl", "w
 
 
 def loss_curve(dtype: str, steps: int = 10) -> dict[str, np.ndarray]:
-    config = debug_agent()
-    config = dataclasses.replace(config, batch_size=4, model=dataclasses.replace(
-        config.model, compute_dtype=dtype))
-    agent = make_agent(config, ActionSpec(True, NUM_ACTIONS))
+    config, agent, step = world_model_trainer(dtype)
     params = agent.init(jax.random.PRNGKey(0)).wm_params
     opt_state = agent.wm_opt.init(params)
-
-    @jax.jit
-    def step(params, opt_state, batch, key):
-        grad_fn = jax.value_and_grad(world_model_loss, has_aux=True)
-        (_, (metrics, _)), grads = grad_fn(params, batch, key, agent.networks, config, True)
-        updates, opt_state = agent.wm_opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, metrics
 
     rng = np.random.default_rng(0)
     curve = {k: [] for k in TERMS}
@@ -49,6 +31,7 @@ def loss_curve(dtype: str, steps: int = 10) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in curve.items()}
 
 
+@pytest.mark.xdist_group("wm-steps")  # with test_learning.py: one float32 step between them
 @pytest.mark.slow(seconds=70)
 def test_bfloat16_losses_track_float32():
     f32, bf16 = loss_curve("float32"), loss_curve("bfloat16")
