@@ -19,14 +19,13 @@ def test_sample_onehot_is_the_categorical_sample(mode):
     key = jax.random.PRNGKey(1)
     sample = mode(dists.sample_onehot)(key, logits)
     index = jax.random.categorical(key, logits)
-    np.testing.assert_allclose(sample, jax.nn.one_hot(index, 7), atol=1e-6)
+    np.testing.assert_array_equal(sample, jax.nn.one_hot(index, 7))  # exactly, not to an ulp
 
 
 def test_onehot_from_gumbel_by_hand():
     logits = jnp.array([[0.0, 1.0, 2.0], [3.0, 0.0, 0.0]])
     gumbel = jnp.array([[5.0, 0.0, 0.0], [0.0, 0.0, 3.5]])  # argmax: class 0, then class 2
-    np.testing.assert_allclose(dists.onehot_from_gumbel(logits, gumbel),
-                               [[1, 0, 0], [0, 0, 1]], atol=1e-6)
+    np.testing.assert_array_equal(dists.onehot_from_gumbel(logits, gumbel), [[1, 0, 0], [0, 0, 1]])
 
 
 def test_sample_onehot_frequencies_match_the_softmax():

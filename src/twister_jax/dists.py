@@ -26,7 +26,9 @@ def onehot_from_gumbel(logits: jnp.ndarray, gumbel: jnp.ndarray) -> jnp.ndarray:
     probs = jax.nn.softmax(logits, axis=-1)
     index = jnp.argmax(logits + gumbel, axis=-1)
     onehot = jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32)
-    return onehot + probs - jax.lax.stop_gradient(probs)
+    # probs - probs is exactly 0, so the value is exactly the one-hot ((onehot + probs) - probs
+    # is not: 1 + p - p can round to 1 - 2^-24).
+    return onehot + (probs - jax.lax.stop_gradient(probs))
 
 
 def mode_onehot(logits: jnp.ndarray) -> jnp.ndarray:
