@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import os
 
-# One CPU device, and LLVM -O1: most tests are bound by compilation, and -O1 compiles their
-# programs faster than the default -O2 for slightly slower steps (test_learning's fixed-batch
-# test: 75 s against 105 s on 2 cores). Subprocesses that the tests start inherit both, but the
-# CLI runs of test_train.py and test_evaluate.py, which run at the default -O2 as `make train`
-# does (see cli_env there).
-TEST_OPT_FLAG = "--xla_backend_optimization_level=1"
+# One CPU device, and LLVM -O0: most tests are bound by compilation, and -O0 compiles their
+# programs faster than -O1 or the default -O2 for slower steps (the in-process tiny run of
+# test_train.py, 21 updates: 16 s against 56 s at -O1 on 2 cores). The few tests bound by the
+# steps they run ask for more where they jit them (OPTIMISED). Subprocesses that the tests start
+# inherit both, except the catch learning run of test_train.py, which runs at the default -O2 as
+# `make train` does.
+TEST_OPT_FLAG = "--xla_backend_optimization_level=0"
+OPTIMISED = {"xla_backend_optimization_level": 2}
+"""`jax.jit(..., compiler_options=OPTIMISED)`: a program that a test runs many times, compiled
+at XLA's default -O2 (the flag above sets the level of every other compilation)."""
 _flags = os.environ.get("XLA_FLAGS", "")
 for _flag in ("--xla_force_host_platform_device_count=1", TEST_OPT_FLAG):
     if _flag.split("=")[0] not in _flags:

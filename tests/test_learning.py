@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import OPTIMISED
 from synthetic import NUM_ACTIONS, moving_dot_batch, moving_dot_latents, world_model_trainer
 
 from twister_jax import losses
@@ -59,7 +61,7 @@ def cpc_accuracy_after_training(cpc_actions: bool, steps: int = 1200) -> np.ndar
         preds, targets = apply(WorldModel.cpc, jnp.concatenate([z, h], -1), a, z)
         return losses.ac_cpc_loss(preds, targets, weights)
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=OPTIMISED)  # 2 x 1,200 steps: -O0 doubles them
     def step(params, opt_state, z, a):
         (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, z, a)
         updates, opt_state = opt.update(grads, opt_state, params)

@@ -35,8 +35,8 @@ TINY = {
     "updates-per-step": 1, "log-every": 1, "eval-every": 0, "final-eval-episodes": 2,
     "eval-envs": 1, "no-video": None,
 }
-"""A catch run of a few updates with an update logged each time (the debug agent as in the
-learning test below, so that both use the same compiled programs)."""
+"""A catch run of a few updates with an update logged each time (the debug agent, as `make train`
+on a CPU trains it)."""
 TINY_STEPS = 52  # updates at agent steps 31..51 (replay >= prefill): 21 updates
 TMP_SUFFIX = ".orbax-checkpoint-tmp"  # what orbax appends to a step folder while writing it
 CLI_TIMEOUT = 480
@@ -56,21 +56,22 @@ def tiny_args(**overrides) -> list[str]:
 # session's, see conftest.py).
 
 
-def run_cli(module: str, args: list[str], cache: Path,
-            timeout: float = CLI_TIMEOUT) -> subprocess.CompletedProcess:
+def run_cli(module: str, args: list[str], cache: Path, timeout: float = CLI_TIMEOUT,
+            test_opt: bool = True) -> subprocess.CompletedProcess:
     """`python -m twister_jax.<module> args` with the session's compilation cache."""
     return subprocess.run([sys.executable, "-m", f"twister_jax.{module}", *args],
-                          env=cli_env(cache), capture_output=True, text=True, timeout=timeout)
+                          env=cli_env(cache, test_opt), capture_output=True, text=True,
+                          timeout=timeout)
 
 
-def cli_env(cache: Path) -> dict[str, str]:
-    """The environment of a CLI process: the session's compilation cache, and XLA's default
-    optimisation level as outside the tests. The catch learning run needs -O2 (see below), and
-    the tiny runs then load its programs from the cache instead of compiling their own at -O1
-    (a tiny run on 2 cores: 53 s with a cold cache, 19 s with a warm one)."""
+def cli_env(cache: Path, test_opt: bool = True) -> dict[str, str]:
+    """The environment of a CLI process: the session's compilation cache, and the tests' XLA
+    optimisation level (so that a tiny run loads the programs that the in-process tiny run
+    compiled) or, with `test_opt` False, XLA's default as outside the tests."""
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "MUJOCO_GL": "egl"}
-    env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(TEST_OPT_FLAG, "").strip()
+    if not test_opt:
+        env["XLA_FLAGS"] = env["XLA_FLAGS"].replace(TEST_OPT_FLAG, "").strip()
     return env
 
 
@@ -130,20 +131,19 @@ LEARNED_RETURN = 0.5
 
 
 # The tests below that train the debug agent on catch (in process or not) run on one worker, in
-# one group with test_evaluate.py, so that the tiny run is trained once, and the CLI runs compile
-# the debug agent's programs once (the learning run, the group's first test, compiles them) and
-# the in-process runs once more (at the tests' -O1).
+# one group with test_evaluate.py, so that the tiny run is trained once and its programs are
+# compiled once (in process; the CLI runs load them from the cache).
 CATCH_RUNS = pytest.mark.xdist_group("catch-runs")
 
 
-@CATCH_RUNS
+@pytest.mark.extra  # 3 to 4 min on 2 cores: the single largest part of `make test` were it there
 @pytest.mark.slow(seconds=230)
 def test_debug_preset_learns_catch(tmp_path, session_compilation_cache):
     """`make train` on a CPU: the debug preset from scratch, as is, in its own process with
-    XLA's default optimisation level (the tests' -O1 makes its 1,200 updates a quarter slower)."""
+    XLA's default optimisation level (the tests' -O0 makes its 944 updates slower)."""
     start = time.monotonic()
     proc = run_cli("train", ["--env", "builtin:catch", "--logdir", str(tmp_path / "run")],
-                   session_compilation_cache, timeout=4 * CLI_TIMEOUT)  # 5 to 7 min here
+                   session_compilation_cache, timeout=4 * CLI_TIMEOUT, test_opt=False)
     minutes = (time.monotonic() - start) / 60
     assert proc.returncode == 0, proc.stderr[-3000:]
     final = json.loads((tmp_path / "run" / "final.json").read_text())
@@ -176,11 +176,12 @@ def test_tiny_run_writes_its_logs(trained):
 
 @pytest.mark.slow(seconds=80)
 @pytest.mark.parametrize("env, extra", [
-    # Not in `make test` (time), in `make test-all`: the catch runs cover the discrete loop and
-    # test_envs.py the ALE protocol; DMC is the only run of continuous actions through the loop.
+    # Not in `make test` (time), in `make test-all`: the catch runs cover the discrete loop,
+    # test_envs.py the ALE and DMC protocols, and test_networks.py and test_gradients.py the
+    # continuous actions' networks and losses. One DMC episode is 500 agent steps at ~25 ms a
+    # rendered frame here: one episode, one env.
     pytest.param("atari:pong", [], marks=pytest.mark.extra),
-    # One DMC episode is 500 agent steps at ~25 ms a rendered frame here: one episode, one env.
-    ("dmc:walker_run", []),
+    pytest.param("dmc:walker_run", [], marks=pytest.mark.extra),
 ])
 def test_smoke_cli(tmp_path, session_compilation_cache, env, extra):
     """The README's smoke command, with a short evaluation, writes the README's run layout."""
