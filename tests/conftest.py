@@ -5,11 +5,11 @@ from __future__ import annotations
 import os
 
 # One CPU device, and LLVM -O0: most tests are bound by compilation, and -O0 compiles their
-# programs faster than -O1 or the default -O2 for slower steps (the in-process tiny run of
-# test_train.py, 21 updates: 16 s against 56 s at -O1 on 2 cores). The few tests bound by the
-# steps they run ask for more where they jit them (OPTIMISED). Subprocesses that the tests start
-# inherit both, except the catch learning run of test_train.py, which runs at the default -O2 as
-# `make train` does.
+# programs faster than -O1 or the default -O2 for slower steps (test_gradients.py and
+# test_tssm.py: 98 s against 128 s at -O1 on 2 cores). The few tests bound by the steps they run
+# ask for more where they jit them (OPTIMISED). Subprocesses that the tests start inherit both
+# (so that a CLI run and an in-process run of one config share their compiled programs), except
+# the catch learning run of test_train.py, which runs at the default -O2 as `make train` does.
 TEST_OPT_FLAG = "--xla_backend_optimization_level=0"
 OPTIMISED = {"xla_backend_optimization_level": 2}
 """`jax.jit(..., compiler_options=OPTIMISED)`: a program that a test runs many times, compiled
