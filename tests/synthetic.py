@@ -4,16 +4,15 @@ the tests fit them with."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import jax
 import numpy as np
-import optax
 
 from twister_jax.agent import Agent, make_agent
 from twister_jax.config import AgentConfig, debug_agent
 from twister_jax.envs.base import ActionSpec
 from twister_jax.types import Batch
-from twister_jax.world_model import world_model_loss
 
 GRID, CELL = 8, 8
 # stay, up, down, left, right
@@ -57,22 +56,15 @@ def moving_dot_latents(rng: np.random.Generator, B: int, T: int, num_latents: in
     return z, np.eye(NUM_ACTIONS, dtype=np.float32)[actions]
 
 
-def world_model_trainer(dtype: str = "float32") -> tuple[AgentConfig, Agent, object]:
+def world_model_trainer(dtype: str = "float32") -> tuple[AgentConfig, Agent, Callable]:
     """(config, agent, step): the debug agent on batches of 4 x 8 (the debug preset's) with
-    `dtype` compute, and its jitted world-model update `step(params, opt_state, batch, key) ->
-    (params, opt_state, metrics)`. The same program for every caller of a dtype, so that
-    test_learning.py and test_precision.py compile the float32 one once (the second loads it from
-    the session's compilation cache)."""
+    `dtype` compute, and its world-model update `Agent.world_model_update` jitted as
+    `step(state, batch, key) -> (state, metrics)`. The same program for every caller of a dtype,
+    so that test_learning.py and test_precision.py compile the float32 one once (the second loads
+    it from the session's compilation cache)."""
     config = debug_agent()
     config = dataclasses.replace(config, batch_size=4, seq_len=8, model=dataclasses.replace(
         config.model, compute_dtype=dtype))
     agent = make_agent(config, ActionSpec(True, NUM_ACTIONS))
-
-    @jax.jit
-    def step(params, opt_state, batch, key):
-        grad_fn = jax.value_and_grad(world_model_loss, has_aux=True)
-        (_, (metrics, _)), grads = grad_fn(params, batch, key, agent.networks, config, True)
-        updates, opt_state = agent.wm_opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, metrics
-
+    step = jax.jit(lambda state, batch, key: agent.world_model_update(state, batch, key)[:2])
     return config, agent, step

@@ -27,13 +27,12 @@ def test_world_model_loss_halves_on_a_fixed_batch():
     """60 debug-size updates on one batch of 4 x 8 moving-dot frames (the debug preset's): the
     loss falls to about a fifth by then."""
     config, agent, step = world_model_trainer()
-    params = agent.init(jax.random.PRNGKey(0)).wm_params
-    opt_state = agent.wm_opt.init(params)
+    state = agent.init(jax.random.PRNGKey(0))
     batch = moving_dot_batch(np.random.default_rng(0), config.batch_size, config.seq_len)
 
     history = []
     for i in range(60):
-        params, opt_state, metrics = step(params, opt_state, batch, jax.random.PRNGKey(i))
+        state, metrics = step(state, batch, jax.random.PRNGKey(i))
         history.append(float(metrics["wm/loss"]))
     first, last = np.mean(history[:5]), np.mean(history[-5:])
     assert np.isfinite(history).all()

@@ -17,15 +17,14 @@ TERMS = ("wm/loss", "wm/reconstruction", "wm/reward", "wm/continue", "wm/kl", "w
 
 def loss_curve(dtype: str, steps: int = 10) -> dict[str, np.ndarray]:
     config, agent, step = world_model_trainer(dtype)
-    params = agent.init(jax.random.PRNGKey(0)).wm_params
-    opt_state = agent.wm_opt.init(params)
+    state = agent.init(jax.random.PRNGKey(0))
 
     rng = np.random.default_rng(0)
     curve = {k: [] for k in TERMS}
     for i in range(steps):
         batch = moving_dot_batch(rng, config.batch_size, config.seq_len)
-        params, opt_state, metrics = step(params, opt_state, batch, jax.random.PRNGKey(i))
-        assert jax.tree_util.tree_leaves(params)[0].dtype == np.float32
+        state, metrics = step(state, batch, jax.random.PRNGKey(i))
+        assert jax.tree_util.tree_leaves(state.wm_params)[0].dtype == np.float32
         for k in TERMS:
             curve[k].append(float(metrics[k]))
     return {k: np.asarray(v) for k, v in curve.items()}
