@@ -252,6 +252,44 @@ def busy_ns(events: list[dict[str, Any]]) -> float:
     return total
 
 
+GAP_BUCKETS_US = (2.0, 10.0, 100.0)  # edges of the idle gaps' histogram, in microseconds
+
+
+def idle_gaps(events: list[dict[str, Any]], names: dict[str, str], steps: int,
+              top: int) -> dict[str, Any]:
+    """The device's idle intervals between kernels (gaps in the union of the events'
+    intervals): their total and count per step by length (`GAP_BUCKETS_US`), and the `top`
+    longest, each with the instruction whose kernel ran last before it and the one that
+    started after it (what the device waited between: a host-side thunk, a command buffer
+    launch, a library call's set-up)."""
+    b = GAP_BUCKETS_US
+    edges = (*b, float("inf"))
+    labels = [f"<{b[0]:g}us", *(f"{lo:g}-{hi:g}us" for lo, hi in zip(b, b[1:], strict=False)),
+              f">={b[-1]:g}us"]
+    count, total = collections.Counter(), collections.Counter()
+    found, end, last = [], -float("inf"), None
+    for ev in sorted(events, key=lambda e: e["start_ns"]):
+        start, stop = ev["start_ns"], ev["start_ns"] + ev["duration_ns"]
+        if last is not None and start > end:
+            gap_us = (start - end) / 1e3
+            label = labels[next(i for i, edge in enumerate(edges) if gap_us < edge)]
+            count[label] += 1
+            total[label] += gap_us
+            found.append((gap_us, last, ev))
+        if stop > end:
+            end, last = stop, ev
+    describe = lambda ev: {"op": ev["op"], "kernel": ev["kernel"][:80],
+                           "op_name": names.get(ev["op"], "")[:160]}
+    return {
+        "idle_ms_per_step": round(sum(total.values()) / 1e3 / steps, 4),
+        "by_length": {label: {"per_step": count[label] / steps,
+                              "ms_per_step": round(total[label] / 1e3 / steps, 4)}
+                      for label in labels},
+        "longest": [{"us": round(us, 1), "after": describe(a), "before": describe(b)}
+                    for us, a, b in sorted(found, key=lambda g: -g[0])[:top]],
+    }
+
+
 def instructions(ev: dict[str, Any], names: dict[str, str], by_kernel: dict[str, str],
                  shared: dict[str, tuple[str, ...]]) -> tuple[str, ...]:
     """The HLO instructions a device event belongs to: its `hlo_op`, except for a kernel run
@@ -396,12 +434,17 @@ def main(argv: list[str] | None = None) -> int:
         **summarise(events, names, args.steps, args.depth, args.top, shared),
     }
     result["idle_fraction"] = 1.0 - result["busy_ms_per_step"] / result["traced_wall_ms"]
+    result["idle_gaps"] = idle_gaps(events, names, args.steps, args.top)
     print(f"traced step {result['traced_wall_ms']:.2f} ms: device busy "
           f"{result['busy_ms_per_step']:.2f} ms, {result['kernels_per_step']:.0f} kernels")
     for title in ("by_part", "by_kind", "by_direction"):
         print(f"{title}:")
         for name, ms in list(result[title].items())[:16]:
             print(f"  {ms:9.3f} ms  {name}")
+    gaps = result["idle_gaps"]
+    print(f"idle between kernels: {gaps['idle_ms_per_step']:.3f} ms per step; by length: "
+          + ", ".join(f"{k} x{v['per_step']:g} ({v['ms_per_step']:.3f} ms)"
+                      for k, v in gaps["by_length"].items()))
     print("top instructions:")
     for op in result["top_ops"][:15]:
         print(f"  {op['ms_per_step']:9.3f} ms  x{op['launches_per_step']:<5g} {op['op']:<24} "

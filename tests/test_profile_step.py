@@ -88,6 +88,27 @@ def test_busy_time_is_the_union_of_intervals():
     assert profile_step.busy_ns(events) == 15 + 5
 
 
+def test_idle_gaps_are_the_holes_between_kernels_with_their_neighbours():
+    names = profile_step.hlo_op_names(HLO)
+    # Two steps; gaps of 1 us (a-b), 50 us (b-c), none (d runs inside c) and 300 us (c-e).
+    events = [{"kernel": f"k_{op}", "op": op, "start_ns": s, "duration_ns": d}
+              for op, s, d in [("a", 0, 1_000), ("b", 2_000, 3_000),
+                               ("fusion.12", 55_000, 25_000), ("copy.1", 60_000, 5_000),
+                               ("e", 380_000, 1_000)]]
+    gaps = profile_step.idle_gaps(events, names, steps=2, top=2)
+    assert gaps["idle_ms_per_step"] == pytest.approx((1 + 50 + 300) / 1e3 / 2)
+    assert gaps["by_length"]["<2us"] == {"per_step": 0.5, "ms_per_step": 0.0005}
+    assert gaps["by_length"]["2-10us"]["per_step"] == 0
+    assert gaps["by_length"]["10-100us"]["per_step"] == 0.5
+    assert gaps["by_length"][">=100us"] == {"per_step": 0.5, "ms_per_step": 0.15}
+    longest = gaps["longest"]
+    assert [g["us"] for g in longest] == [300.0, 50.0]
+    # The kernel that ended last before a gap (c), not the one that started last (d).
+    assert longest[0]["after"]["op"] == "fusion.12" and longest[0]["before"]["op"] == "e"
+    assert "decoder/Conv_0" in longest[0]["after"]["op_name"]
+    assert longest[1]["after"]["op"] == "b" and longest[1]["before"]["op"] == "fusion.12"
+
+
 def test_summarise_per_step_and_grouped():
     names = profile_step.hlo_op_names(HLO)
     events = [
