@@ -82,8 +82,15 @@ class RelativeAttention(nn.Module):
                      name="pos")(rel).reshape(self.context + 1, heads, dh)
         content = jnp.einsum("nqhd,nkhd->nhqk", q + u.astype(q.dtype), k)
         by_dist = jnp.einsum("nqhd,chd->nhqc", q + vb.astype(q.dtype), r)  # (N, heads, Tq, C+1)
-        onehot = jax.nn.one_hot(dist, self.context + 1, dtype=by_dist.dtype)  # (Tq, Tk, C+1)
-        position = jnp.einsum("nhqc,qkc->nhqk", by_dist, onehot)
+        if memory is None:
+            # The parallel pass is differentiated: a one-hot matmul, whose gradient is a matmul
+            # too (a gather's is a scatter-add).
+            onehot = jax.nn.one_hot(dist, self.context + 1, dtype=by_dist.dtype)  # (Tq, Tk, C+1)
+            position = jnp.einsum("nhqc,qkc->nhqk", by_dist, onehot)
+        else:
+            # The cached step (imagination and acting, never differentiated): a gather by the
+            # ring buffer's distances, which can fuse into the softmax's kernel.
+            position = jnp.take_along_axis(by_dist, dist[None, None], axis=-1)
         scores = (content + position).astype(jnp.float32) / np.sqrt(dh)
         scores = jnp.where(mask[:, None], scores, NEG_INF)
         weights = jax.nn.softmax(scores, axis=-1)
