@@ -28,6 +28,16 @@ def test_onehot_from_gumbel_by_hand():
     np.testing.assert_array_equal(dists.onehot_from_gumbel(logits, gumbel), [[1, 0, 0], [0, 0, 1]])
 
 
+@pytest.mark.parametrize("mode", MODES)
+def test_gumbel_max_is_the_straight_through_sample_without_gradient(mode):
+    logits = jax.random.normal(jax.random.PRNGKey(6), (64, 32, 32)) * 3
+    noise = jax.random.gumbel(jax.random.PRNGKey(7), (64, 32, 32))
+    np.testing.assert_array_equal(mode(dists.gumbel_max)(logits, noise),
+                                  dists.onehot_from_gumbel(logits, noise))
+    grad = jax.grad(lambda x: jnp.sum(logits * dists.gumbel_max(x, noise)))(logits)
+    np.testing.assert_array_equal(grad, 0)
+
+
 def test_sample_onehot_frequencies_match_the_softmax():
     logits = jnp.array([1.0, 0.0, -1.0, 2.0])
     samples = dists.sample_onehot(jax.random.PRNGKey(2), jnp.broadcast_to(logits, (20_000, 4)))

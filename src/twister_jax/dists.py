@@ -24,11 +24,17 @@ def onehot_from_gumbel(logits: jnp.ndarray, gumbel: jnp.ndarray) -> jnp.ndarray:
     gumbel [..., C] holds standard Gumbel draws (the Gumbel-max trick), straight-through."""
     logits = logits.astype(jnp.float32)
     probs = jax.nn.softmax(logits, axis=-1)
-    index = jnp.argmax(logits + gumbel, axis=-1)
-    onehot = jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32)
     # probs - probs is exactly 0, so the value is exactly the one-hot ((onehot + probs) - probs
     # is not: 1 + p - p can round to 1 - 2^-24).
-    return onehot + (probs - jax.lax.stop_gradient(probs))
+    return gumbel_max(logits, gumbel) + (probs - jax.lax.stop_gradient(probs))
+
+
+def gumbel_max(logits: jnp.ndarray, gumbel: jnp.ndarray) -> jnp.ndarray:
+    """The one-hot of argmax(logits + gumbel) over the last axis, without gradient: the value of
+    `onehot_from_gumbel` where no gradient is taken (imagination, acting), without the softmax
+    that its straight-through term costs (XLA keeps probs - probs, which is not 0 for NaN)."""
+    index = jnp.argmax(logits.astype(jnp.float32) + gumbel, axis=-1)
+    return jax.lax.stop_gradient(jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32))
 
 
 def mode_onehot(logits: jnp.ndarray) -> jnp.ndarray:
@@ -65,7 +71,7 @@ def policy_noise(key: jax.Array, shape: tuple[int, ...], dim: int, discrete: boo
 def policy_from_noise(out: jnp.ndarray, noise: jnp.ndarray, discrete: bool) -> jnp.ndarray:
     """`policy_sample` with its noise given (from `policy_noise`), without gradient."""
     if discrete:
-        return jax.lax.stop_gradient(onehot_from_gumbel(out, noise))
+        return gumbel_max(out, noise)
     mean, std = normal_params(out)
     return jax.lax.stop_gradient(mean + std * noise)
 

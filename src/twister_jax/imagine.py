@@ -83,7 +83,7 @@ def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, netwo
             h, cache = apply(WorldModel.step, carry.z, preprocess_action(action, discrete),
                              not_first, carry.cache)
             prior_logits = apply(WorldModel.prior, h)
-            z = flat(jax.lax.stop_gradient(dists.onehot_from_gumbel(prior_logits, noise_latent)))
+            z = flat(dists.gumbel_max(prior_logits, noise_latent))
             return ImagineCarry(z, h, cache), (jnp.concatenate([z, h.astype(z.dtype)], -1), action)
 
         _, (feats, actions) = jax.lax.scan(step, start, (action_noise, latent_noise),
