@@ -17,9 +17,11 @@ MODES = [pytest.param(lambda f, **_: f, id="eager"), pytest.param(jax.jit, id="j
 def test_sample_onehot_is_the_categorical_sample(mode):
     logits = jax.random.normal(jax.random.PRNGKey(0), (6, 5, 7))
     key = jax.random.PRNGKey(1)
-    sample = mode(dists.sample_onehot)(key, logits)
     index = jax.random.categorical(key, logits)
-    np.testing.assert_array_equal(sample, jax.nn.one_hot(index, 7))  # exactly, not to an ulp
+    for straight_through in (True, False):
+        sample = mode(dists.sample_onehot, static_argnames="straight_through")(
+            key, logits, straight_through=straight_through)
+        np.testing.assert_array_equal(sample, jax.nn.one_hot(index, 7))  # exactly, not to an ulp
 
 
 def test_onehot_from_gumbel_by_hand():

@@ -150,7 +150,8 @@ class Agent:
         apply = lambda method, *a: wm.apply({"params": wm_params}, *a, method=method)
         key_post, key_action = jax.random.split(key)
         h, cache = apply(WorldModel.step, pstate.z, pstate.action, is_first, pstate.cache)
-        z = flat(dists.sample_onehot(key_post, apply(WorldModel.encode, obs)))
+        z = flat(dists.sample_onehot(key_post, apply(WorldModel.encode, obs),
+                                     straight_through=False))
         feat = jnp.concatenate([z, h.astype(z.dtype)], axis=-1)
         out = self.networks.actor.apply({"params": actor_params}, feat)
         if greedy:

@@ -10,13 +10,16 @@ import jax
 import jax.numpy as jnp
 
 
-def sample_onehot(key: jax.Array, logits: jnp.ndarray) -> jnp.ndarray:
+def sample_onehot(key: jax.Array, logits: jnp.ndarray, straight_through: bool = True
+                  ) -> jnp.ndarray:
     """One-hot sample over the last axis with straight-through gradients.
 
-    The forward value is the one-hot sample; the gradient is that of softmax(logits). Draws the
+    The forward value is the one-hot sample; the gradient is that of softmax(logits), or none
+    with `straight_through=False` (acting: the same sample, without the softmax). Draws the
     same sample as `jax.random.categorical(key, logits.astype(float32))`.
     """
-    return onehot_from_gumbel(logits, jax.random.gumbel(key, logits.shape, jnp.float32))
+    gumbel = jax.random.gumbel(key, logits.shape, jnp.float32)
+    return onehot_from_gumbel(logits, gumbel) if straight_through else gumbel_max(logits, gumbel)
 
 
 def onehot_from_gumbel(logits: jnp.ndarray, gumbel: jnp.ndarray) -> jnp.ndarray:
