@@ -257,36 +257,53 @@ GAP_BUCKETS_US = (2.0, 10.0, 100.0)  # edges of the idle gaps' histogram, in mic
 
 def idle_gaps(events: list[dict[str, Any]], names: dict[str, str], steps: int,
               top: int) -> dict[str, Any]:
-    """The device's idle intervals between kernels (gaps in the union of the events'
-    intervals): their total and count per step by length (`GAP_BUCKETS_US`), and the `top`
-    longest, each with the instruction whose kernel ran last before it and the one that
+    """The device's idle intervals between the kernels of a step (gaps in the union of the
+    events' intervals): their total and count per step by length (`GAP_BUCKETS_US`), and the
+    `top` longest, each with the instruction whose kernel ended last before it and the one that
     started after it (what the device waited between: a host-side thunk, a command buffer
-    launch, a library call's set-up)."""
-    b = GAP_BUCKETS_US
-    edges = (*b, float("inf"))
-    labels = [f"<{b[0]:g}us", *(f"{lo:g}-{hi:g}us" for lo, hi in zip(b, b[1:], strict=False)),
-              f">={b[-1]:g}us"]
+    launch, a library call's set-up).
+
+    Every traced step runs the same kernels, so the events sorted by start split into `steps`
+    equal runs (`split`). The gap from one run's end to the next run's first kernel is the host's
+    wait for the step and its next dispatch, not the step's: it is left out, and its mean is
+    `between_steps_ms`. Events that do not split evenly are taken as one run (`split` False).
+    """
+    edges_us = GAP_BUCKETS_US
+    labels = [f"<{edges_us[0]:g}us",
+              *(f"{lo:g}-{hi:g}us" for lo, hi in zip(edges_us, edges_us[1:], strict=False)),
+              f">={edges_us[-1]:g}us"]
+    ordered = sorted(events, key=lambda e: e["start_ns"])
+    split = steps > 1 and len(ordered) % steps == 0
+    size = max(len(ordered) // steps if split else len(ordered), 1)
+    runs = [ordered[i:i + size] for i in range(0, len(ordered), size)]
     count, total = collections.Counter(), collections.Counter()
-    found, end, last = [], -float("inf"), None
-    for ev in sorted(events, key=lambda e: e["start_ns"]):
-        start, stop = ev["start_ns"], ev["start_ns"] + ev["duration_ns"]
-        if last is not None and start > end:
-            gap_us = (start - end) / 1e3
-            label = labels[next(i for i, edge in enumerate(edges) if gap_us < edge)]
-            count[label] += 1
-            total[label] += gap_us
-            found.append((gap_us, last, ev))
-        if stop > end:
-            end, last = stop, ev
+    found, between, previous_end = [], [], None
+    for run in runs:
+        end, last = -float("inf"), None
+        for ev in run:
+            start, stop = ev["start_ns"], ev["start_ns"] + ev["duration_ns"]
+            if last is not None and start > end:
+                gap_us = (start - end) / 1e3
+                label = labels[sum(gap_us >= edge for edge in edges_us)]
+                count[label] += 1
+                total[label] += gap_us
+                found.append((gap_us, last, ev))
+            if stop > end:
+                end, last = stop, ev
+        if previous_end is not None:
+            between.append((run[0]["start_ns"] - previous_end) / 1e6)
+        previous_end = end
     describe = lambda ev: {"op": ev["op"], "kernel": ev["kernel"][:80],
                            "op_name": names.get(ev["op"], "")[:160]}
     return {
+        "split": split,
         "idle_ms_per_step": round(sum(total.values()) / 1e3 / steps, 4),
+        "between_steps_ms": round(statistics.mean(between), 4) if between else None,
         "by_length": {label: {"per_step": count[label] / steps,
                               "ms_per_step": round(total[label] / 1e3 / steps, 4)}
                       for label in labels},
-        "longest": [{"us": round(us, 1), "after": describe(a), "before": describe(b)}
-                    for us, a, b in sorted(found, key=lambda g: -g[0])[:top]],
+        "longest": [{"us": round(us, 1), "after": describe(prev), "before": describe(nxt)}
+                    for us, prev, nxt in sorted(found, key=lambda g: -g[0])[:top]],
     }
 
 

@@ -88,25 +88,35 @@ def test_busy_time_is_the_union_of_intervals():
     assert profile_step.busy_ns(events) == 15 + 5
 
 
-def test_idle_gaps_are_the_holes_between_kernels_with_their_neighbours():
+def test_idle_gaps_are_the_holes_between_kernels_of_a_step_with_their_neighbours():
     names = profile_step.hlo_op_names(HLO)
-    # Two steps; gaps of 1 us (a-b), 50 us (b-c), none (d runs inside c) and 300 us (c-e).
+    # Step 1: gaps of 1 us (a-b), exactly 10 us (b-c), none (d runs inside c, e starts as c
+    # ends) and 300 us (e-f). Step 2, 1 ms later: one gap of 2 us. Given in reverse order.
+    step1 = [("a", 0, 1_000), ("b", 2_000, 3_000), ("fusion.12", 15_000, 25_000),
+             ("copy.1", 20_000, 5_000), ("e", 40_000, 1_000), ("f", 341_000, 1_000)]
+    step2 = [("a", 1_342_000, 1_000), ("b", 1_345_000, 1_000), ("fusion.12", 1_346_000, 1_000),
+             ("copy.1", 1_347_000, 1_000), ("e", 1_348_000, 1_000), ("f", 1_349_000, 1_000)]
     events = [{"kernel": f"k_{op}", "op": op, "start_ns": s, "duration_ns": d}
-              for op, s, d in [("a", 0, 1_000), ("b", 2_000, 3_000),
-                               ("fusion.12", 55_000, 25_000), ("copy.1", 60_000, 5_000),
-                               ("e", 380_000, 1_000)]]
+              for op, s, d in reversed(step1 + step2)]
     gaps = profile_step.idle_gaps(events, names, steps=2, top=2)
-    assert gaps["idle_ms_per_step"] == pytest.approx((1 + 50 + 300) / 1e3 / 2)
-    assert gaps["by_length"]["<2us"] == {"per_step": 0.5, "ms_per_step": 0.0005}
-    assert gaps["by_length"]["2-10us"]["per_step"] == 0
-    assert gaps["by_length"]["10-100us"]["per_step"] == 0.5
-    assert gaps["by_length"][">=100us"] == {"per_step": 0.5, "ms_per_step": 0.15}
+    assert gaps["split"]
+    assert gaps["idle_ms_per_step"] == pytest.approx((1 + 10 + 300 + 2) / 1e3 / 2)
+    assert gaps["between_steps_ms"] == pytest.approx(1.0)  # left out of the steps' idle time
+    assert gaps["by_length"] == {
+        "<2us": {"per_step": 0.5, "ms_per_step": 0.0005},
+        "2-10us": {"per_step": 0.5, "ms_per_step": 0.001},
+        "10-100us": {"per_step": 0.5, "ms_per_step": 0.005},
+        ">=100us": {"per_step": 0.5, "ms_per_step": 0.15}}
     longest = gaps["longest"]
-    assert [g["us"] for g in longest] == [300.0, 50.0]
+    assert [g["us"] for g in longest] == [300.0, 10.0]
+    assert longest[0]["after"]["op"] == "e" and longest[0]["before"]["op"] == "f"
     # The kernel that ended last before a gap (c), not the one that started last (d).
-    assert longest[0]["after"]["op"] == "fusion.12" and longest[0]["before"]["op"] == "e"
-    assert "decoder/Conv_0" in longest[0]["after"]["op_name"]
     assert longest[1]["after"]["op"] == "b" and longest[1]["before"]["op"] == "fusion.12"
+    assert "decoder/Conv_0" in longest[1]["before"]["op_name"]
+    # Events that do not split into equal steps count as one run, the gap between steps too.
+    odd = profile_step.idle_gaps(events[1:], names, steps=2, top=1)
+    assert not odd["split"] and odd["between_steps_ms"] is None
+    assert odd["longest"][0]["us"] == 1000.0
 
 
 def test_summarise_per_step_and_grouped():
