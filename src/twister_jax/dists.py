@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 def sample_onehot(key: jax.Array, logits: jnp.ndarray, straight_through: bool = True
                   ) -> jnp.ndarray:
-    """One-hot sample over the last axis with straight-through gradients.
+    """One-hot sample over the last axis, with straight-through gradients by default.
 
     The forward value is the one-hot sample; the gradient is that of softmax(logits), or none
     with `straight_through=False` (acting: the same sample, without the softmax). Draws the

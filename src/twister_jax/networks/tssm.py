@@ -6,7 +6,9 @@ enter only through the distance between query and key (sinusoidal relative encod
 by a learned linear layer, with the global content bias u and position bias v of
 Transformer-XL), so a token's output does not depend on its absolute time: the same code serves
 the parallel masked pass over a replay window (`memory=None`) and the cached step of
-imagination and acting (`memory` = the keys and values of the last `context` tokens).
+imagination and acting (`memory` = the keys and values of the last `context` tokens); only the
+lookup of the position scores by distance differs (a one-hot matmul in the differentiated
+pass, a gather in the step).
 """
 
 from __future__ import annotations
@@ -90,7 +92,8 @@ class RelativeAttention(nn.Module):
         else:
             # The cached step (imagination and acting, never differentiated): a gather by the
             # ring buffer's distances, which can fuse into the softmax's kernel.
-            position = jnp.take_along_axis(by_dist, dist[None, None], axis=-1)
+            position = jnp.take_along_axis(by_dist, dist[None, None], axis=-1,
+                                           mode="promise_in_bounds")  # dist in [0, C]
         scores = (content + position).astype(jnp.float32) / np.sqrt(dh)
         scores = jnp.where(mask[:, None], scores, NEG_INF)
         weights = jax.nn.softmax(scores, axis=-1)
