@@ -240,16 +240,23 @@ def plane_summary(xspace_path: str) -> list[dict[str, Any]]:
     return out
 
 
-def busy_ns(events: list[dict[str, Any]]) -> float:
-    """Length of the union of the events' intervals."""
-    total, end = 0.0, -float("inf")
+def intervals(events: list[dict[str, Any]]) -> list[tuple[float, float, dict, dict]]:
+    """The union of the events' intervals, in time order: (start, end, the event that starts it,
+    the event that ends it last) per maximal interval; touching events are one interval."""
+    out: list[list] = []
     for ev in sorted(events, key=lambda e: e["start_ns"]):
         start, stop = ev["start_ns"], ev["start_ns"] + ev["duration_ns"]
-        if stop <= end:
-            continue
-        total += stop - max(start, end)
-        end = stop
-    return total
+        if out and start <= out[-1][1]:
+            if stop > out[-1][1]:
+                out[-1][1], out[-1][3] = stop, ev
+        else:
+            out.append([start, stop, ev, ev])
+    return [tuple(i) for i in out]
+
+
+def busy_ns(events: list[dict[str, Any]]) -> float:
+    """Length of the union of the events' intervals."""
+    return sum(end - start for start, end, _, _ in intervals(events))
 
 
 GAP_BUCKETS_US = (2.0, 10.0, 100.0)  # edges of the idle gaps' histogram, in microseconds
@@ -273,26 +280,19 @@ def idle_gaps(events: list[dict[str, Any]], names: dict[str, str], steps: int,
               *(f"{lo:g}-{hi:g}us" for lo, hi in zip(edges_us, edges_us[1:], strict=False)),
               f">={edges_us[-1]:g}us"]
     ordered = sorted(events, key=lambda e: e["start_ns"])
-    split = steps > 1 and len(ordered) % steps == 0
+    split = len(ordered) % steps == 0
     size = max(len(ordered) // steps if split else len(ordered), 1)
-    runs = [ordered[i:i + size] for i in range(0, len(ordered), size)]
+    runs = [intervals(ordered[i:i + size]) for i in range(0, len(ordered), size)]
     count, total = collections.Counter(), collections.Counter()
-    found, between, previous_end = [], [], None
+    found = []
     for run in runs:
-        end, last = -float("inf"), None
-        for ev in run:
-            start, stop = ev["start_ns"], ev["start_ns"] + ev["duration_ns"]
-            if last is not None and start > end:
-                gap_us = (start - end) / 1e3
-                label = labels[sum(gap_us >= edge for edge in edges_us)]
-                count[label] += 1
-                total[label] += gap_us
-                found.append((gap_us, last, ev))
-            if stop > end:
-                end, last = stop, ev
-        if previous_end is not None:
-            between.append((run[0]["start_ns"] - previous_end) / 1e6)
-        previous_end = end
+        for (_, end, _, prev), (start, _, nxt, _) in zip(run, run[1:], strict=False):
+            gap_us = (start - end) / 1e3
+            label = labels[sum(gap_us >= edge for edge in edges_us)]
+            count[label] += 1
+            total[label] += gap_us
+            found.append((gap_us, prev, nxt))
+    between = [(b[0][0] - a[-1][1]) / 1e6 for a, b in zip(runs, runs[1:], strict=False)]
     describe = lambda ev: {"op": ev["op"], "kernel": ev["kernel"][:80],
                            "op_name": names.get(ev["op"], "")[:160]}
     return {
