@@ -33,11 +33,12 @@ def onehot_from_gumbel(logits: jnp.ndarray, gumbel: jnp.ndarray) -> jnp.ndarray:
 
 
 def gumbel_max(logits: jnp.ndarray, gumbel: jnp.ndarray) -> jnp.ndarray:
-    """The one-hot of argmax(logits + gumbel) over the last axis, without gradient: the value of
-    `onehot_from_gumbel` where no gradient is taken (imagination, acting), without the softmax
-    that its straight-through term costs (XLA keeps probs - probs, which is not 0 for NaN)."""
+    """The one-hot of argmax(logits + gumbel) over the last axis, without gradient (the argmax
+    is an integer): the value of `onehot_from_gumbel` where no gradient is taken (imagination,
+    acting), without the softmax that its straight-through term costs (XLA keeps
+    probs - probs, which is not 0 for NaN)."""
     index = jnp.argmax(logits.astype(jnp.float32) + gumbel, axis=-1)
-    return jax.lax.stop_gradient(jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32))
+    return jax.nn.one_hot(index, logits.shape[-1], dtype=jnp.float32)
 
 
 def mode_onehot(logits: jnp.ndarray) -> jnp.ndarray:
