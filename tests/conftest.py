@@ -19,6 +19,9 @@ for _flag in ("--xla_force_host_platform_device_count=1", TEST_OPT_FLAG):
     if _flag.split("=")[0] not in _flags:
         _flags = f"{_flags} {_flag}".strip()
 os.environ["XLA_FLAGS"] = _flags
+# The suite is the CPU's (what CI runs), also on a machine with a GPU; JAX_PLATFORMS=cuda
+# overrides it.
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
