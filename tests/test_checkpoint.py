@@ -173,8 +173,8 @@ SAVER = textwrap.dedent("""
 
 
 def test_sigkill_during_save_keeps_previous_checkpoint(tmp_path):
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen([sys.executable, "-c", SAVER, str(tmp_path)], env=env,
+    # The saver inherits conftest's environment (the CPU platform among it).
+    proc = subprocess.Popen([sys.executable, "-c", SAVER, str(tmp_path)],
                             stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "saved 1"
