@@ -108,6 +108,36 @@ def test_crop_size_follows_scale_and_ratio(variant, area, aspect):
     assert np.all(got[..., 1] >= 0.0) and np.all(got[..., 1] <= width - 1)
 
 
+@VARIANTS
+def test_crops_that_do_not_fit_are_drawn_again(variant):
+    # Slopes on ramps give each crop's size: dy = h / H = sqrt(s / r), dx = w / W = sqrt(s r).
+    # With the default ranges 17.5 % of single draws do not fit (NumPy, 1e6 draws); clipped to
+    # the image, each would span its full height or width. Redrawn, no crop does (none of 400
+    # falls back: 0.175^10 per image), and every area and aspect ratio is in its range.
+    height, width = 16, 12
+    ys, xs = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    ramp = np.stack([ys, xs, ys + xs], axis=-1).astype(np.float32)
+    images = np.broadcast_to(ramp, (400, height, width, 3))
+    crop = variant(augment.random_resized_crop)
+    got = np.asarray(crop(jax.random.key(5), images))
+    dy = got[:, 8, 0, 0] - got[:, 7, 0, 0]  # interior rows and columns: no clipped samples
+    dx = got[:, 0, 6, 1] - got[:, 0, 5, 1]
+    assert np.all(np.maximum(dy, dx) < 0.999)
+    area, aspect = dy * dx, dx / dy
+    assert np.all(area >= 0.25 - 1e-4) and np.all(area <= 1.0 + 1e-4)
+    assert np.all(aspect >= 3 / 4 - 1e-4) and np.all(aspect <= 4 / 3 + 1e-4)
+    assert area.max() > 0.9 and area.min() < 0.3  # the whole range is drawn
+    # No draw can fit (every crop of area 1 and aspect 2 is wider than the image): the whole image.
+    whole = np.asarray(crop(jax.random.key(6), images[:4], (1.0, 1.0), (2.0, 2.0)))
+    np.testing.assert_allclose(whole, images[:4], atol=1e-4)
+
+
+@pytest.mark.parametrize("tries", [0, 1.5])
+def test_random_resized_crop_rejects_bad_tries(tries):
+    with pytest.raises(ValueError, match="tries"):
+        augment.random_resized_crop(jax.random.key(0), np.zeros((1, 8, 8, 3)), tries=tries)
+
+
 def test_random_resized_crop_independent_and_deterministic():
     images = np.broadcast_to(_image((1, 1, 16, 12, 3), seed=3), (2, 3, 16, 12, 3))
     key = jax.random.key(2)

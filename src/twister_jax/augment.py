@@ -68,12 +68,18 @@ def random_resized_crop(
     images: chex.Array,
     scale: tuple[float, float] = (0.25, 1.0),
     ratio: tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0),
+    tries: int = 10,
 ) -> chex.Array:
     """Random resized crop of each image, resampled back to its size, independently per image.
 
     Per image: area fraction `s ~ U(scale)`, aspect ratio `r = exp(u)` with
-    `u ~ U(log ratio[0], log ratio[1])`, crop size `h = min(H sqrt(s / r), H)`,
-    `w = min(W sqrt(s r), W)` (continuous, not rounded), offsets `top ~ U(0, H - h)`,
+    `u ~ U(log ratio[0], log ratio[1])`, crop size `h = H sqrt(s / r)`, `w = W sqrt(s r)`
+    (continuous, not rounded). A draw whose crop does not fit in the image is rejected: the crop
+    is the first of `tries` independent draws that fits, or the whole image if none does, as in
+    torchvision's `RandomResizedCrop`: each crop has the size it was drawn with, from the
+    distribution conditioned on fitting (clipped to the image instead, 17.5 % of the draws of
+    the default ranges would become crops of the full height or width, smaller than drawn and
+    of another aspect ratio). Offsets `top ~ U(0, H - h)`,
     `left ~ U(0, W - w)`, then `crop_and_resize` to `H x W` (bilinear, at pixel centres).
 
     Args:
@@ -82,20 +88,28 @@ def random_resized_crop(
       scale: `(low, high)`, range of the crop's area as a fraction of the image's.
       ratio: `(low, high)`, range of the crop's aspect ratio `width / height` (relative to the
         image's). Both may be Python floats or traced scalars.
+      tries: draws of `(s, r)` per image before falling back to the whole image (static).
 
     Returns:
       `[..., H, W, C]` float32, in the input's value range (the caller casts or rescales).
     """
     chex.assert_rank(images, {*range(3, 10)})
+    if not isinstance(tries, int) or tries < 1:
+        raise ValueError(f"tries must be a positive int, got {tries!r}")
     *lead, in_h, in_w, channels = images.shape
     flat = images.reshape((-1, in_h, in_w, channels))  # (N, H, W, C)
     num = flat.shape[0]
     key_s, key_r, key_y, key_x = jax.random.split(key, 4)
     scale = jnp.asarray(scale, jnp.float32)
     log_ratio = jnp.log(jnp.asarray(ratio, jnp.float32))
-    s = jax.random.uniform(key_s, (num,), minval=scale[0], maxval=scale[1])
-    r = jnp.exp(jax.random.uniform(key_r, (num,), minval=log_ratio[0], maxval=log_ratio[1]))
-    height = jnp.minimum(in_h * jnp.sqrt(s / r), in_h)
+    s = jax.random.uniform(key_s, (tries, num), minval=scale[0], maxval=scale[1])
+    r = jnp.exp(jax.random.uniform(key_r, (tries, num), minval=log_ratio[0],
+                                   maxval=log_ratio[1]))
+    fits = (s / r <= 1.0) & (s * r <= 1.0)  # h <= H and w <= W
+    first = jnp.argmax(fits, axis=0)  # the first draw that fits (0 when none does)
+    pick = lambda x: jnp.where(fits.any(axis=0), jnp.take_along_axis(x, first[None], 0)[0], 1.0)
+    s, r = pick(s), pick(r)
+    height = jnp.minimum(in_h * jnp.sqrt(s / r), in_h)  # the minimum only absorbs rounding
     width = jnp.minimum(in_w * jnp.sqrt(s * r), in_w)
     top = jax.random.uniform(key_y, (num,)) * (in_h - height)
     left = jax.random.uniform(key_x, (num,)) * (in_w - width)
