@@ -114,6 +114,14 @@ def test_sampling_reproducible_from_seed():
     assert not np.array_equal(a.obs, c.obs)
 
 
+def test_sampling_with_another_generator_leaves_the_buffers_draws():
+    a, b = filled(40, 2, 5, 30, seed=3), filled(40, 2, 5, 30, seed=3)
+    side = b.sample(4, rng=np.random.default_rng(7))
+    np.testing.assert_array_equal(a.sample(64).obs, b.sample(64).obs)
+    again = filled(40, 2, 5, 30, seed=3).sample(4, rng=np.random.default_rng(7))
+    np.testing.assert_array_equal(side.obs, again.obs)
+
+
 @pytest.mark.parametrize("steps", [12, 35])  # not yet full, and wrapped
 def test_save_load_round_trip(tmp_path, steps):
     original = filled(capacity=40, num_envs=2, seq_len=5, steps=steps, seed=1)

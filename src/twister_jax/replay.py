@@ -91,12 +91,18 @@ class Replay:
         self._head = (h + 1) % self.stream_capacity
         self._count = min(self._count + 1, self.stream_capacity)
 
-    def sample(self, batch_size: int) -> Batch:
-        """B windows drawn uniformly, with replacement, from the valid windows: [B, T, ...]."""
+    def sample(self, batch_size: int, rng: np.random.Generator | None = None) -> Batch:
+        """B windows drawn uniformly, with replacement, from the valid windows: [B, T, ...].
+
+        Drawn with the buffer's own generator (seeded, saved with the buffer), or with `rng`,
+        which leaves the buffer's draws as they were: a sample for a figure does not change the
+        training batches that follow.
+        """
         per_stream = self._count - self.seq_len + 1
         if per_stream <= 0:
             raise ValueError(f"{self._count} rows per stream, fewer than seq_len {self.seq_len}")
-        idx = self._rng.integers(0, self.num_envs * per_stream, size=batch_size)
+        rng = self._rng if rng is None else rng
+        idx = rng.integers(0, self.num_envs * per_stream, size=batch_size)
         stream, start = np.divmod(idx, per_stream)  # start: offset from the oldest row
         oldest = self._head if self._count == self.stream_capacity else 0
         rows = (oldest + start[:, None] + np.arange(self.seq_len)) % self.stream_capacity  # (B, T)

@@ -244,7 +244,9 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
         if cfg.video and frames is not None:
             logger.video("eval", frames, counters["agent_steps"])
         if cfg.video and len(replay) >= cfg.agent.seq_len:
-            sample = replay.sample(min(4, cfg.agent.batch_size))
+            # Its own generator, so that the training batches do not depend on --video.
+            sample = replay.sample(min(4, cfg.agent.batch_size),
+                                   rng=np.random.default_rng([cfg.seed, counters["agent_steps"]]))
             context = min(5, cfg.agent.seq_len - 1)
             model = agent.open_loop(state.wm_params, sample, context, key)
             logger.image("open_loop", open_loop_grid(sample.obs, model, context),
