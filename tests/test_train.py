@@ -136,11 +136,11 @@ LEARNED_RETURN = 0.5
 CATCH_RUNS = pytest.mark.xdist_group("catch-runs")
 
 
-@pytest.mark.extra  # 3 to 4 min on 2 cores: the single largest part of `make test` were it there
-@pytest.mark.slow(seconds=230)
+@pytest.mark.extra  # 3 min on 2 cores: the single largest part of `make test` were it there
+@pytest.mark.slow(seconds=180)
 def test_debug_preset_learns_catch(tmp_path, session_compilation_cache):
     """`make train` on a CPU: the debug preset from scratch, as is, in its own process with
-    XLA's default optimisation level (the tests' -O0 makes its 944 updates slower)."""
+    XLA's default optimisation level (the tests' -O0 makes its 1,544 updates slower)."""
     start = time.monotonic()
     proc = run_cli("train", ["--env", "builtin:catch", "--logdir", str(tmp_path / "run")],
                    session_compilation_cache, timeout=4 * CLI_TIMEOUT, test_opt=False)

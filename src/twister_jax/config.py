@@ -260,11 +260,12 @@ def dmc(env: str = "dmc:walker_run") -> TrainConfig:
 
 
 def debug(env: str = "builtin:catch") -> TrainConfig:
-    """About 4 minutes on 2 CPU cores: the debug agent, 1 update per agent step on batches of
-    4 x 8 (on a CPU more updates beat bigger batches; catch episodes last 3 steps), 1,200 steps.
-    On builtin:catch the greedy return goes from the random policy's -0.5 to about +1."""
+    """A few minutes on 2 CPU cores: the debug agent, 1 update per agent step on batches of
+    4 x 8 (on a CPU more updates beat bigger batches; catch episodes last 3 steps), 1,800 steps.
+    On builtin:catch the greedy return goes from the random policy's -0.5 to +0.8 to +1 (seeds 0
+    to 3; at 1,200 steps two of them were still at +0.25)."""
     dmc_like = env.startswith("dmc:")
-    return TrainConfig(env=env, preset="debug", steps=1_200, num_envs=4 if dmc_like else 1,
+    return TrainConfig(env=env, preset="debug", steps=1_800, num_envs=4 if dmc_like else 1,
                        updates_per_step=0.25 if dmc_like else 1.0, prefill=256,
                        replay_capacity=100_000,
                        eval_every=300, eval_episodes=16, final_eval_episodes=64,
