@@ -74,12 +74,11 @@ def random_resized_crop(
 
     Per image: area fraction `s ~ U(scale)`, aspect ratio `r = exp(u)` with
     `u ~ U(log ratio[0], log ratio[1])`, crop size `h = H sqrt(s / r)`, `w = W sqrt(s r)`
-    (continuous, not rounded). A draw whose crop does not fit in the image is rejected: the crop
-    is the first of `tries` independent draws that fits, or the whole image if none does, as in
-    torchvision's `RandomResizedCrop`: each crop has the size it was drawn with, from the
-    distribution conditioned on fitting (clipped to the image instead, 17.5 % of the draws of
-    the default ranges would become crops of the full height or width, smaller than drawn and
-    of another aspect ratio). Offsets `top ~ U(0, H - h)`,
+    (continuous, not rounded). A draw whose crop does not fit in the image is redrawn: the crop is
+    the first of `tries` independent draws that fits, or the whole image if none does, as in
+    torchvision's `RandomResizedCrop` (clipped to the image instead, the 17.5 % of the default
+    ranges' draws that do not fit would be crops of the full height or width, smaller than
+    drawn). Offsets `top ~ U(0, H - h)`,
     `left ~ U(0, W - w)`, then `crop_and_resize` to `H x W` (bilinear, at pixel centres).
 
     Args:
