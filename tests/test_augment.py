@@ -42,6 +42,12 @@ _jax_resample = jax.jit(
 )
 
 
+def _ramp(height, width):
+    """image[y, x] = (y, x, y + x), float32: bilinear sampling of it is exact."""
+    ys, xs = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    return np.stack([ys, xs, ys + xs], axis=-1).astype(np.float32)
+
+
 def _image(shape, seed=0):
     return np.random.default_rng(seed).integers(0, 256, size=shape, dtype=np.uint8)
 
@@ -91,8 +97,7 @@ def test_crop_size_follows_scale_and_ratio(variant, area, aspect):
     # On ramps image[y, x] = (y, x) bilinear sampling is exact, so the output's slope along
     # each axis is crop_size / image_size: height = H sqrt(s / r), width = W sqrt(s r).
     height, width = 16, 12
-    ys, xs = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    ramp = np.stack([ys, xs, ys + xs], axis=-1).astype(np.float32)
+    ramp = _ramp(height, width)
     images = np.broadcast_to(ramp, (2, 3, height, width, 3))
     crop = variant(augment.random_resized_crop)
     got = np.asarray(crop(jax.random.key(1), images, (area, area), (aspect, aspect)))
@@ -115,8 +120,7 @@ def test_crops_that_do_not_fit_are_drawn_again(variant):
     # the image, each would span its full height or width. Redrawn, no crop does (none of 400
     # falls back: 0.175^10 per image), and every area and aspect ratio is in its range.
     height, width = 16, 12
-    ys, xs = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    ramp = np.stack([ys, xs, ys + xs], axis=-1).astype(np.float32)
+    ramp = _ramp(height, width)
     images = np.broadcast_to(ramp, (400, height, width, 3))
     crop = variant(augment.random_resized_crop)
     got = np.asarray(crop(jax.random.key(5), images))

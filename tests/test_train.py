@@ -140,7 +140,7 @@ CATCH_RUNS = pytest.mark.xdist_group("catch-runs")
 @pytest.mark.slow(seconds=180)
 def test_debug_preset_learns_catch(tmp_path, session_compilation_cache):
     """`make train` on a CPU: the debug preset from scratch, as is, in its own process with
-    XLA's default optimisation level (the tests' -O0 makes its 1,544 updates slower)."""
+    XLA's default optimisation level (the tests' -O0 makes its 1,545 updates slower)."""
     start = time.monotonic()
     proc = run_cli("train", ["--env", "builtin:catch", "--logdir", str(tmp_path / "run")],
                    session_compilation_cache, timeout=4 * CLI_TIMEOUT, test_opt=False)
