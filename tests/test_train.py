@@ -166,12 +166,28 @@ def test_tiny_run_writes_its_logs(trained):
     assert all(row["train/return"] in (-1.0, 1.0) and row["train/length"] == 3
                for row in episodes)
     metrics = read_jsonl(trained / "metrics.jsonl")
-    assert [row["updates"] for row in metrics] == list(range(21))
+    assert [row["updates"] for row in metrics] == list(range(1, 22))
     assert all(np.isfinite(row[name]) for row in metrics for name in train.LOSS_KEYS)
     assert len(read_jsonl(trained / "scores.jsonl")) == 1
     assert any(p.name.startswith("events.out.tfevents") for p in (trained / "tb").iterdir())
     with Checkpointer(trained / "checkpoints", read_only=True) as ckpt:
         assert ckpt.all_steps() == [26, 52]
+
+
+@CATCH_RUNS
+def test_several_envs_wait_for_a_window_in_every_stream(tmp_path):
+    """Two training envs and a prefill shorter than a window: updates start once each env's
+    stream holds seq_len (8) steps, at agent step 16, two per loop step of 2 agent steps; the
+    evaluation at step 12 draws no open-loop figure (no window yet) and the one at 24 does."""
+    logdir = tmp_path / "run"
+    args = tiny_args(steps=24, num_envs=2, prefill=4, eval_every=12, eval_episodes=2,
+                     checkpoint_every=24, logdir=logdir)
+    args[args.index("--no-video")] = "--video"
+    final = train.train(train.parse_config(args))
+    assert final["final"]
+    assert json.loads((logdir / "final.json").read_text())["updates"] == 10
+    assert [row["updates"] for row in read_jsonl(logdir / "metrics.jsonl")] == list(range(1, 11))
+    assert sorted(p.name for p in (logdir / "images").iterdir()) == ["open_loop_24.png"]
 
 
 @pytest.mark.slow(seconds=80)
@@ -278,6 +294,11 @@ BAD_INPUTS = {
                                                  "96 now"]),
     "other seed": ({"seed": 1}, ["different run", "'seed' is 0"]),
     "other env": ({"env": "atari:pong"}, ["different run", "'env' is 'builtin:catch'"]),
+    "no checkpoint interval": ({"checkpoint-every": 0}, ["--checkpoint-every must be at least 1"]),
+    "no log interval": ({"log-every": 0}, ["--log-every must be at least 1, got 0"]),
+    "negative train ratio": ({"updates-per-step": -1}, ["--updates-per-step", "got -1"]),
+    "replay below a window": ({"replay-capacity": 7}, ["--replay-capacity 7", "holds 7 steps",
+                                                       "agent.seq_len 8"]),
 }
 
 
@@ -369,7 +390,7 @@ def test_same_seed_same_first_20_updates(tmp_path, trained):
                                              logdir=other)))
 
     def first_updates(logdir: Path) -> list[dict]:
-        rows = [row for row in read_jsonl(logdir / "metrics.jsonl") if row["updates"] < 20]
+        rows = [row for row in read_jsonl(logdir / "metrics.jsonl") if row["updates"] <= 20]
         for row in rows:
             del row["agent_steps_per_s"]  # wall clock
         return rows

@@ -200,7 +200,8 @@ class TrainConfig:
     updates_per_step: float = 1.0
     """Train ratio: updates per agent step (Atari 1; DMC 0.5, i.e. 2 updates per step of 4 envs)."""
     prefill: int = 6400
-    """Agent steps of uniform random actions before the first update (100 windows of 64)."""
+    """Agent steps of uniform random actions before the first update (100 windows of 64); at
+    least agent.seq_len per training env, so that every env's replay stream holds a window."""
     replay_capacity: int = 1_000_000
     """Replay capacity in agent steps, over all training envs."""
     eval_every: int = 10_000

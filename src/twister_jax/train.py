@@ -129,6 +129,7 @@ class MetricBuffer:
         self.items: list[tuple[int, dict]] = []
 
     def add(self, update: int, metrics: dict) -> None:
+        """update: the number of updates done, this one included (1 for the first)."""
         self.items.append((update, metrics))
 
     def fetch(self) -> tuple[int, dict[str, float]] | None:
@@ -171,8 +172,7 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     use_compile_cache(cfg.compile_cache)
     logdir = cfg.logdir or os.path.join("logs", f"{cfg.env.replace(':', '-')}-{cfg.preset}"
                                                 f"-seed{cfg.seed}")
-    if cfg.env_workers < 0:
-        raise UsageError(f"--env-workers must be at least 0, got {cfg.env_workers}")
+    check_counts(cfg)
     try:
         env = envs.enter_context(make_env(cfg.env, cfg.num_envs, cfg.seed,
                                           cfg.env_workers if cfg.num_envs > 1 else 0))
@@ -212,7 +212,7 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
 
     logger = Logger(logdir)
     metrics_buf = MetricBuffer()
-    prefill = max(cfg.prefill, cfg.agent.seq_len)
+    prefill = max(cfg.prefill, cfg.agent.seq_len * cfg.num_envs)  # a window in every stream
     pstate = agent.initial_policy_state(cfg.num_envs)
     ts = env.reset()  # a resumed run starts new episodes; its replay streams stay continuous
     ep_return, ep_length = np.zeros(cfg.num_envs), np.zeros(cfg.num_envs, int)
@@ -243,7 +243,7 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
         logger.scalars(counters["agent_steps"], entry, stream="scores")
         if cfg.video and frames is not None:
             logger.video("eval", frames, counters["agent_steps"])
-        if cfg.video and len(replay) >= cfg.agent.seq_len:
+        if cfg.video and replay.num_windows:
             # Its own generator, so that the training batches do not depend on --video.
             sample = replay.sample(min(4, cfg.agent.batch_size),
                                    rng=np.random.default_rng([cfg.seed, counters["agent_steps"]]))
@@ -277,8 +277,8 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
                         next_batch = to_device(replay.sample(cfg.agent.batch_size))
                     key = jax.random.fold_in(key_train, counters["updates"])
                     state, metrics = agent.train_step(state, next_batch, key)
-                    metrics_buf.add(counters["updates"], metrics)
                     counters["updates"] += 1
+                    metrics_buf.add(counters["updates"], metrics)
                     counters["update_credit"] -= 1.0
                     next_batch = to_device(replay.sample(cfg.agent.batch_size))
                     if counters["updates"] % cfg.log_every == 0:
@@ -311,6 +311,29 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
         json.dump({"env": cfg.env, "seed": cfg.seed, "agent_steps": counters["agent_steps"],
                    "updates": counters["updates"], **final}, f, indent=2)
     return final
+
+
+# The smallest value of each count of a run: below it a run would divide by zero, never train or
+# evaluate nothing.
+MINIMUM = {"steps": 1, "num_envs": 1, "prefill": 0, "eval_every": 0,
+           "eval_episodes": 1, "final_eval_episodes": 1, "eval_envs": 1, "env_workers": 0,
+           "checkpoint_every": 1, "log_every": 1}
+
+
+def check_counts(cfg: TrainConfig) -> None:
+    """Raises UsageError, naming the flag, for a count below its minimum, a negative ratio or a
+    replay that cannot hold one training window per env."""
+    for name, low in MINIMUM.items():
+        value = getattr(cfg, name)
+        if value < low:
+            raise UsageError(f"--{name.replace('_', '-')} must be at least {low}, got {value}")
+    if not cfg.updates_per_step >= 0:  # NaN included
+        raise UsageError(f"--updates-per-step must be at least 0, got {cfg.updates_per_step}")
+    rows = cfg.replay_capacity // cfg.num_envs
+    if rows < cfg.agent.seq_len:
+        raise UsageError(f"--replay-capacity {cfg.replay_capacity} over {cfg.num_envs} envs "
+                         f"holds {rows} steps per env, fewer than agent.seq_len "
+                         f"{cfg.agent.seq_len}")
 
 
 # ---------------------------------------------------------------------------------------------
