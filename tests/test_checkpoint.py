@@ -216,7 +216,7 @@ def test_replay_round_trip(tmp_path):
     with Checkpointer(tmp_path) as ckpt:
         assert not ckpt.restore_replay(make_replay(0))  # no replay file yet
         ckpt.save(5, state, {"env_steps": 18}, replay=replay)
-        assert (tmp_path / "replay.npz").exists()
+        assert (tmp_path / "replay-5.npz").exists()
     fresh = make_replay(rows=0, seed=1)
     with Checkpointer(tmp_path) as ckpt:
         ckpt.restore(state)
@@ -227,17 +227,50 @@ def test_replay_round_trip(tmp_path):
         np.testing.assert_array_equal(x, y)
 
 
-def test_replay_newer_than_checkpoint_is_reported(tmp_path):
+def test_replay_of_a_save_cut_short_is_not_loaded(tmp_path):
+    """A later save wrote its replay, then died before its checkpoint was finished: the resume
+    loads the replay of the checkpoint it restores, and the next save deletes the other one."""
     replay = make_replay(rows=6)
     with Checkpointer(tmp_path) as ckpt:
         ckpt.save(1, make_state(), {}, replay=replay)
-    # A later save wrote the replay, then died before its checkpoint was finished.
-    make_replay(rows=8).save(tmp_path / "replay.npz")
+    make_replay(rows=8).save(tmp_path / "replay-2.npz")
+    fresh = make_replay(0)
+    with Checkpointer(tmp_path) as ckpt:
+        ckpt.restore(make_state())
+        assert ckpt.restore_replay(fresh, strict=True)
+        assert len(fresh) == 12
+        ckpt.save(3, make_state(), {}, replay=fresh)
+    assert sorted(p.name for p in tmp_path.glob("replay*")) == ["replay-3.npz"]
+
+
+def test_replay_that_does_not_match_its_record_is_reported(tmp_path):
+    with Checkpointer(tmp_path) as ckpt:
+        ckpt.save(1, make_state(), {}, replay=make_replay(rows=6))
+    make_replay(rows=8).save(tmp_path / "replay-1.npz")  # rewritten behind the checkpoint's back
     with Checkpointer(tmp_path) as ckpt:
         with pytest.warns(UserWarning, match="16 rows.*recorded 12 rows"):
             assert ckpt.restore_replay(make_replay(0))
         with pytest.raises(CheckpointMismatch, match="16 rows"):
             ckpt.restore_replay(make_replay(0), strict=True)
+
+
+def test_replay_files_kept_and_deleted(tmp_path):
+    """Only the newest checkpoint's replay stays; a save without one leaves none; a killed write's
+    temporary file is deleted by the next writer, not by a reader; no checkpoint, no replay."""
+    with Checkpointer(tmp_path) as ckpt:
+        assert not ckpt.restore_replay(make_replay(0))
+        ckpt.save(1, make_state(), {}, replay=make_replay(rows=6))
+        ckpt.save(2, make_state(), {}, replay=make_replay(rows=7))
+        assert sorted(p.name for p in tmp_path.glob("replay*")) == ["replay-2.npz"]
+        ckpt.save(3, make_state(), {})
+        assert not list(tmp_path.glob("replay*"))
+        assert not ckpt.restore_replay(make_replay(0))
+    orphan = tmp_path / "replay-4.npz.abc123.tmp"
+    orphan.write_bytes(b"partial")
+    Checkpointer(tmp_path, read_only=True).close()
+    assert orphan.exists()
+    Checkpointer(tmp_path).close()
+    assert not orphan.exists()
 
 
 def test_numpy_rng_state_round_trip(tmp_path):

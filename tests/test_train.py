@@ -175,6 +175,26 @@ def test_tiny_run_writes_its_logs(trained):
 
 
 @CATCH_RUNS
+def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained):
+    """The tiny run resumed from its checkpoint at 52 to 78: the final evaluation row written
+    after that checkpoint is gone, the metrics go on without a repeated update, and the resumed
+    envs start other episodes than the run's first ones (same seed, same steps otherwise)."""
+    logdir = tmp_path / "run"
+    shutil.copytree(trained, logdir)
+    train.train(train.parse_config(tiny_args(steps=78, checkpoint_every=26, logdir=logdir)))
+    assert [row["updates"] for row in read_jsonl(logdir / "metrics.jsonl")] == list(range(1, 48))
+    assert [(row["step"], row["final"]) for row in read_jsonl(logdir / "scores.jsonl")] == [
+        (78, 1.0)]
+    with np.load(logdir / "checkpoints" / "replay-78.npz") as data:
+        obs, is_first = data["obs"][0], data["is_first"][0]
+    assert len(obs) == 78 and is_first[52]
+    starts = np.flatnonzero(is_first)
+    before, after = obs[starts[starts < 52]], obs[starts[starts >= 52]]
+    n = min(len(before), len(after))
+    assert n >= 6 and not np.array_equal(before[:n], after[:n])
+
+
+@CATCH_RUNS
 def test_several_envs_wait_for_a_window_in_every_stream(tmp_path):
     """Two training envs and a prefill shorter than a window: updates start once each env's
     stream holds seq_len (8) steps, at agent step 16, two per loop step of 2 agent steps; the
@@ -224,7 +244,7 @@ def test_smoke_cli(tmp_path, session_compilation_cache, env, extra):
     assert events and events[0].stat().st_size > 0
     assert (logdir / "videos" / "eval_300.gif").stat().st_size > 0
     assert (logdir / "images" / "open_loop_300.png").stat().st_size > 0
-    assert (logdir / "checkpoints" / "replay.npz").exists()
+    assert [p.name for p in (logdir / "checkpoints").glob("replay*")] == ["replay-300.npz"]
     with Checkpointer(logdir / "checkpoints", read_only=True) as ckpt:
         assert ckpt.all_steps() == [300]
 

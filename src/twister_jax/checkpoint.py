@@ -7,7 +7,8 @@
         ckpt.restore_replay(replay)
 
 Layout of `directory`: one orbax step folder per kept checkpoint, `<step>/state` (the state
-pytree, `StandardSave`) and `<step>/meta` (a JSON record, `JsonSave`), plus one `replay.npz`.
+pytree, `StandardSave`) and `<step>/meta` (a JSON record, `JsonSave`, which names the replay
+file saved with it), plus `replay-<step>.npz`, the replay of the newest checkpoint only.
 
 Atomicity. Orbax writes a step into `<step>.orbax-checkpoint-tmp` and renames it to `<step>` once
 every file is written; `latest_step()` lists only finished step folders, so a process killed in
@@ -15,10 +16,13 @@ the middle of `save` leaves the previous checkpoint as the latest. Saves are syn
 (`enable_async_checkpointing=False`, then `wait_until_finished`): when `save` returns, the rename
 has happened. A writing `Checkpointer` deletes leftover temporary folders (in the background from
 its creation, done before its first save); a `read_only` one, for a second process such as an
-evaluator, leaves them to the writer. The replay is written (tmp + os.replace) before the orbax
-save, so it is never older than the newest checkpoint; it can be newer when a save was cut short,
-which `restore_replay` detects from the row count and head recorded in the checkpoint and reports.
-Files are not fsynced: a kill of the process is covered, a power cut may not be.
+evaluator, leaves them to the writer. The replay of step s is written to `replay-<s>.npz` (tmp +
+os.replace) before the orbax save, and the replay files of older checkpoints are deleted only
+once that save has finished, so the newest checkpoint's replay is always on disk, as of its own
+step: a save cut short leaves the previous checkpoint with its replay (about 2 replays of disk
+while a save runs). A writing `Checkpointer` also deletes the temporary files of replay writes
+that a killed process left. Files are not fsynced: a kill of the process is covered, a power cut
+may not be.
 
 `config_fingerprint` and `check_run_config` guard a log directory against being resumed with a
 different configuration.
@@ -38,7 +42,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-REPLAY_FILE = "replay.npz"
+REPLAY_PREFIX = "replay-"  # replay-<step>.npz, and replay-<step>.npz.<random>.tmp while written
+LEGACY_REPLAY_FILE = "replay.npz"  # the one replay file of checkpoints whose record names none
 CONFIG_FILE = "config.json"
 _STATE, _RECORD = "state", "meta"  # orbax item names inside each step folder
 
@@ -78,10 +83,12 @@ class Checkpointer:
             },
         )
         self._last: tuple[int, dict] | None = None  # (step, record) of the last save/restore
+        if not read_only:
+            self._remove_replay_files(keep=None, temporary_only=True)
 
-    @property
-    def replay_path(self) -> str:
-        return os.path.join(self.directory, REPLAY_FILE)
+    def replay_path(self, step: int) -> str:
+        """Where `save(step, ..., replay=...)` writes the replay."""
+        return os.path.join(self.directory, f"{REPLAY_PREFIX}{int(step)}.npz")
 
     def all_steps(self) -> list[int]:
         """Steps of the finished checkpoints on disk, oldest first."""
@@ -116,15 +123,17 @@ class Checkpointer:
                              f"{self.directory}")
         record = {"meta": meta, "replay": None}
         if replay is not None:
-            replay.save(self.replay_path)
-            record["replay"] = _replay_info(self.replay_path)
+            path = self.replay_path(step)
+            replay.save(path)
+            record["replay"] = {"file": os.path.basename(path), **_replay_info(path)}
         args = ocp.args.Composite(
             **{_STATE: ocp.args.StandardSave(state), _RECORD: ocp.args.JsonSave(record)})
         saved = self._manager.save(step, args=args)
         self._manager.wait_until_finished()
         if not saved:
             raise RuntimeError(f"orbax declined to save step {step} in {self.directory}")
-        self._last = (step, _canonical(record))  # the checkpoint that names replay.npz now
+        self._last = (step, _canonical(record))
+        self._remove_replay_files(keep=record["replay"] and record["replay"]["file"])
         return True
 
     def restore(self, target_state: Any, step: int | None = None) -> tuple[Any, dict]:
@@ -150,35 +159,33 @@ class Checkpointer:
         return restored[_STATE], record["meta"]
 
     def restore_replay(self, replay, strict: bool = False) -> bool:
-        """Loads `<directory>/replay.npz` into `replay`; False when there is no such file.
+        """Loads the replay saved with the checkpoint last restored or saved here (else the
+        latest on disk) into `replay`; False when that checkpoint saved none or its file is gone.
 
-        Compares the file with what the checkpoint last restored or saved here (else the latest
-        on disk) recorded about it; on a mismatch it warns, or raises CheckpointMismatch
-        when `strict`, naming both row counts.
+        Compares the file with the row count and head the checkpoint recorded; on a mismatch it
+        warns, or raises CheckpointMismatch when `strict`, naming both row counts.
         """
-        if not os.path.exists(self.replay_path):
-            return False
         if self._last is not None:
             step, record = self._last
         else:
             step = self.latest_step()
             record = self._read_record(step) if step is not None else None
-        found = _replay_info(self.replay_path)
         expected = None if record is None else record.get("replay")
+        if expected is None:
+            return False
+        expected = dict(expected)
+        path = os.path.join(self.directory, expected.pop("file", LEGACY_REPLAY_FILE))
+        if not os.path.exists(path):
+            return False
+        found = _replay_info(path)
         if expected != found:
-            if record is None:
-                recorded = "there is no checkpoint"
-            elif expected is None:
-                recorded = f"checkpoint {step} saved no replay"
-            else:
-                recorded = (f"checkpoint {step} recorded {expected['rows']} rows "
-                            f"(head {expected['head']})")
-            msg = (f"{self.replay_path} holds {found['rows']} rows (head {found['head']}) but "
-                   f"{recorded}; the file comes from another save")
+            msg = (f"{path} holds {found['rows']} rows (head {found['head']}) but checkpoint "
+                   f"{step} recorded {expected['rows']} rows (head {expected['head']}); the "
+                   f"file comes from another save")
             if strict:
                 raise CheckpointMismatch(msg)
             warnings.warn(msg, stacklevel=2)
-        replay.load(self.replay_path)
+        replay.load(path)
         return True
 
     def close(self) -> None:
@@ -189,6 +196,15 @@ class Checkpointer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def _remove_replay_files(self, keep: str | None, temporary_only: bool = False) -> None:
+        """Deletes the replay files here but `keep` (a file name), or only the temporary ones."""
+        for name in os.listdir(self.directory):
+            temporary = name.startswith(REPLAY_PREFIX) and name.endswith(".tmp")
+            saved = (name.startswith(REPLAY_PREFIX) and name.endswith(".npz")
+                     or name == LEGACY_REPLAY_FILE)
+            if name != keep and (temporary or (saved and not temporary_only)):
+                os.remove(os.path.join(self.directory, name))
 
     def _read_record(self, step: int) -> dict:
         args = ocp.args.Composite(**{_RECORD: ocp.args.JsonRestore()})
@@ -216,6 +232,15 @@ class Checkpointer:
                 raise CheckpointMismatch(
                     f"{where}: leaf '{path}' (shape {shape} in the checkpoint) is not in the "
                     f"target")
+
+
+def latest_step(directory: str | os.PathLike) -> int | None:
+    """The newest finished checkpoint's step in `directory` (read-only); None when there is none
+    or no such directory."""
+    if not os.path.isdir(directory):
+        return None
+    with Checkpointer(directory, read_only=True) as ckpt:
+        return ckpt.latest_step()
 
 
 def _path_str(path: Iterable[Any]) -> str:

@@ -221,7 +221,9 @@ class TrainConfig:
     log_every: int = 250
     """Updates between metric fetches from the device (the only host syncs of training)."""
     save_replay: bool = True
-    """Save the replay with each checkpoint so that a resumed run continues exactly."""
+    """Save the replay with each checkpoint, so that a resumed run goes on training on the data
+    gathered until then (without it, the replay is refilled from scratch). Either way a resumed
+    run's envs start new episodes, seeded from the seed and the step it resumes at."""
     video: bool = True
     """Write a GIF of one evaluation episode and an image of open-loop predictions."""
     compile_cache: str = "~/.cache/twister_jax/xla"

@@ -9,8 +9,9 @@
 Files under `logdir`: `<stream>.jsonl` (one JSON object per line, `{"step": s, name: value}`,
 non-finite values as null, opened for appending so a resumed run goes on in the same files),
 `tb/` (TensorBoard events, tensorboardX), `videos/<name>_<step>.gif` and
-`images/<name>_<step>.png`. After a resume, steps between the last checkpoint and the crash
-appear twice in the jsonl files; readers should keep the last row of each step.
+`images/<name>_<step>.png`. A checkpoint records `sizes()`; the resumed run's Logger gets them as
+`rewind` and `purge_step` one past the checkpoint's step, so that the rows and TensorBoard events
+that the stopped run wrote after its checkpoint are dropped instead of appearing twice.
 """
 
 from __future__ import annotations
@@ -31,11 +32,20 @@ class Logger:
     """Appends scalars to jsonl files and TensorBoard; writes GIF videos and PNG images."""
 
     def __init__(self, logdir: str | os.PathLike, tensorboard: bool = True,
-                 purge_step: int | None = None):
-        """purge_step: on resume, TensorBoard hides events of earlier runs from this step on."""
+                 purge_step: int | None = None, rewind: dict[str, int] | None = None):
+        """purge_step: on resume, TensorBoard hides events of earlier runs from this step on.
+        rewind: on resume, the `sizes()` recorded at the checkpoint: each `<stream>.jsonl` is cut
+        back to its size then, and one that did not exist then is deleted."""
         self.logdir = os.fspath(logdir)
         os.makedirs(self.logdir, exist_ok=True)
         self._files: dict[str, Any] = {}
+        if rewind is not None:
+            for stream, size in self.sizes().items():
+                path = os.path.join(self.logdir, f"{stream}.jsonl")
+                if stream not in rewind:
+                    os.remove(path)
+                elif size > rewind[stream]:
+                    os.truncate(path, rewind[stream])
         self._tb = None
         if tensorboard:
             from tensorboardX import SummaryWriter
@@ -92,6 +102,13 @@ class Logger:
             tag = name if "/" in name else f"images/{name}"
             self._tb.add_image(tag, array, int(step), dataformats="HWC")
         return path
+
+    def sizes(self) -> dict[str, int]:
+        """Bytes written so far to every `<stream>.jsonl` of the logdir, by stream name."""
+        for f in self._files.values():
+            f.flush()
+        return {name[:-len(".jsonl")]: os.path.getsize(os.path.join(self.logdir, name))
+                for name in sorted(os.listdir(self.logdir)) if name.endswith(".jsonl")}
 
     def flush(self) -> None:
         for f in self._files.values():

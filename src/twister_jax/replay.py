@@ -129,7 +129,8 @@ class Replay:
             seq_len=self.seq_len,
             rng=self._rng.bit_generator.state,
         )
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)),
+                                   prefix=os.path.basename(path) + ".", suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(

@@ -32,6 +32,7 @@ from twister_jax.checkpoint import (
     CheckpointMismatch,
     RunMismatch,
     check_run_config,
+    latest_step,
     numpy_rng_state,
     set_numpy_rng_state,
     write_run_config,
@@ -148,6 +149,14 @@ class MetricBuffer:
         return items[-1][0], {k: float(np.mean([m[k] for _, m in items])) for k in keys}
 
 
+def env_seed(seed: int, resume_step: int | None) -> int:
+    """The training envs' seed: the run's, or on resume one drawn from it and the step resumed
+    at, so that a resumed run plays new episodes and not the first ones of the seed again."""
+    if resume_step is None:
+        return seed
+    return int(np.random.SeedSequence([seed, resume_step]).generate_state(1)[0])
+
+
 def to_device(batch: Batch) -> Batch:
     return jax.device_put(batch)
 
@@ -173,8 +182,10 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     logdir = cfg.logdir or os.path.join("logs", f"{cfg.env.replace(':', '-')}-{cfg.preset}"
                                                 f"-seed{cfg.seed}")
     check_counts(cfg)
+    ckpt_dir = os.path.join(logdir, "checkpoints")
+    resume_step = latest_step(ckpt_dir)
     try:
-        env = envs.enter_context(make_env(cfg.env, cfg.num_envs, cfg.seed,
+        env = envs.enter_context(make_env(cfg.env, cfg.num_envs, env_seed(cfg.seed, resume_step),
                                           cfg.env_workers if cfg.num_envs > 1 else 0))
     except ValueError as e:
         raise UsageError(str(e)) from None
@@ -196,11 +207,12 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     replay = Replay(cfg.replay_capacity, cfg.num_envs, env.obs_shape, spec.dim,
                     cfg.agent.seq_len, cfg.seed)
     host_rng = np.random.default_rng(cfg.seed)
-    ckpt = Checkpointer(os.path.join(logdir, "checkpoints"))
+    ckpt = Checkpointer(ckpt_dir)
     counters = {"agent_steps": 0, "updates": 0, "episodes": 0, "update_credit": 0.0}
-    if ckpt.latest_step() is not None:
+    meta = {}
+    if resume_step is not None:
         try:
-            state, meta = ckpt.restore(state)
+            state, meta = ckpt.restore(state, step=resume_step)
         except CheckpointMismatch as e:
             raise UsageError(f"the checkpoint in {logdir} is from another config: {e}") from None
         counters.update(meta["counters"])
@@ -210,11 +222,13 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
         print(f"resuming {logdir} at agent step {counters['agent_steps']}", file=sys.stderr)
     write_run_config(logdir, run_config)
 
-    logger = Logger(logdir)
+    # A resumed run drops the rows and events that the stopped run wrote after its checkpoint.
+    logger = Logger(logdir, purge_step=None if resume_step is None else resume_step + 1,
+                    rewind=meta.get("log_sizes"))
     metrics_buf = MetricBuffer()
     prefill = max(cfg.prefill, cfg.agent.seq_len * cfg.num_envs)  # a window in every stream
     pstate = agent.initial_policy_state(cfg.num_envs)
-    ts = env.reset()  # a resumed run starts new episodes; its replay streams stay continuous
+    ts = env.reset()  # a resumed run starts new episodes (is_first marks them in the replay)
     ep_return, ep_length = np.zeros(cfg.num_envs), np.zeros(cfg.num_envs, int)
     next_batch = None
     last_eval = counters["agent_steps"] // cfg.eval_every if cfg.eval_every else 0
@@ -223,7 +237,8 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
 
     def save_checkpoint():
         flush()
-        meta = {"counters": counters, "host_rng": numpy_rng_state(host_rng)}
+        meta = {"counters": counters, "host_rng": numpy_rng_state(host_rng),
+                "log_sizes": logger.sizes()}
         ckpt.save(counters["agent_steps"], state, meta, replay if cfg.save_replay else None)
 
     def flush():
