@@ -195,6 +195,21 @@ def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained):
 
 
 @CATCH_RUNS
+def test_evaluation_video_ends_with_the_last_frame(trained):
+    """A catch episode is 3 steps: its video has the first frame, the ball falling, and the last
+    one, with the ball in the paddle's row."""
+    args = tiny_args(steps=TINY_STEPS, logdir=trained)
+    _, state, _ = restore_latest(trained / "checkpoints", args)
+    env = make_env("builtin:catch", 1, 0)
+    agent = make_agent(train.parse_config(args).agent, env.action_spec)
+    returns, frames = train.evaluate(agent, state, env, 1, jax.random.PRNGKey(0), record=True)
+    assert len(returns) == 1 and frames.shape == (4, 64, 64, 3)
+    ball = np.all(frames == catch_lib.BALL_COLOUR, axis=-1)  # (T + 1, 64, 64)
+    ball_rows = [np.flatnonzero(b.any(axis=1))[0] // catch_lib.CELL for b in ball]
+    assert ball_rows == [0, 1, 2, 3]
+
+
+@CATCH_RUNS
 def test_several_envs_wait_for_a_window_in_every_stream(tmp_path):
     """Two training envs and a prefill shorter than a window: updates start once each env's
     stream holds seq_len (8) steps, at agent step 16, two per loop step of 2 agent steps; the

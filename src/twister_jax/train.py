@@ -84,7 +84,7 @@ def evaluate(agent: Agent, state: TrainState, env: VecEnv, episodes: int, key: j
     """Greedy episodes over the env's parallel sub-envs: each runs ceil(episodes / N) of them.
 
     Returns the first `episodes` returns in sub-env order and, if `record`, the frames
-    [T, 64, 64, 3] of sub-env 0's first episode.
+    [T + 1, 64, 64, 3] of sub-env 0's first episode, from its first to its last observation.
     """
     n = env.num_envs
     quota = math.ceil(episodes / n)
@@ -100,6 +100,8 @@ def evaluate(agent: Agent, state: TrainState, env: VecEnv, episodes: int, key: j
         if record and not results[0]:
             frames.append(ts.obs[0])
         ts = env.step(to_env_actions(np.asarray(action), agent.discrete))
+        if record and not results[0] and ts.is_last[0]:
+            frames.append(ts.obs[0])  # the episode's last frame
         ret += ts.reward
         for i in np.flatnonzero(ts.is_last):
             if len(results[i]) < quota:
