@@ -9,6 +9,7 @@ is under test (the command line, exit codes, SIGKILL).
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import shutil
@@ -175,13 +176,15 @@ def test_tiny_run_writes_its_logs(trained):
 
 
 @CATCH_RUNS
-def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained):
+def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplog):
     """The tiny run resumed from its checkpoint at 52 to 78: the final evaluation row written
     after that checkpoint is gone, the metrics go on without a repeated update, and the resumed
     envs start other episodes than the run's first ones (same seed, same steps otherwise)."""
     logdir = tmp_path / "run"
     shutil.copytree(trained, logdir)
-    train.train(train.parse_config(tiny_args(steps=78, checkpoint_every=26, logdir=logdir)))
+    with caplog.at_level(logging.WARNING):
+        train.train(train.parse_config(tiny_args(steps=78, checkpoint_every=26, logdir=logdir)))
+    assert not caplog.records  # orbax's notes on a read-only manager are hidden
     assert [row["updates"] for row in read_jsonl(logdir / "metrics.jsonl")] == list(range(1, 48))
     assert [(row["step"], row["final"]) for row in read_jsonl(logdir / "scores.jsonl")] == [
         (78, 1.0)]

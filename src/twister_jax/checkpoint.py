@@ -30,8 +30,10 @@ different configuration.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 import os
 import tempfile
 import warnings
@@ -67,21 +69,22 @@ class Checkpointer:
             raise ValueError(f"keep must be at least 1, got {keep}")
         self.directory = os.path.abspath(os.fspath(directory))
         self.read_only = read_only
-        options = ocp.CheckpointManagerOptions(
-            max_to_keep=None if read_only else keep,
-            enable_async_checkpointing=False,
-            create=not read_only,
-            cleanup_tmp_directories=not read_only,
-            read_only=read_only,
-        )
-        self._manager = ocp.CheckpointManager(
-            self.directory,
-            options=options,
-            item_handlers={
-                _STATE: ocp.StandardCheckpointHandler(),
-                _RECORD: ocp.JsonCheckpointHandler(),
-            },
-        )
+        with _quiet_absl() if read_only else contextlib.nullcontext():
+            options = ocp.CheckpointManagerOptions(
+                max_to_keep=None if read_only else keep,
+                enable_async_checkpointing=False,
+                create=not read_only,
+                cleanup_tmp_directories=not read_only,
+                read_only=read_only,
+            )
+            self._manager = ocp.CheckpointManager(
+                self.directory,
+                options=options,
+                item_handlers={
+                    _STATE: ocp.StandardCheckpointHandler(),
+                    _RECORD: ocp.JsonCheckpointHandler(),
+                },
+            )
         self._last: tuple[int, dict] | None = None  # (step, record) of the last save/restore
         if not read_only:
             self._remove_replay_files(keep=None, temporary_only=True)
@@ -232,6 +235,18 @@ class Checkpointer:
                 raise CheckpointMismatch(
                     f"{where}: leaf '{path}' (shape {shape} in the checkpoint) is not in the "
                     f"target")
+
+
+@contextlib.contextmanager
+def _quiet_absl():
+    """Hides orbax's informational warnings about read-only managers."""
+    log = logging.getLogger("absl")
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
 
 
 def latest_step(directory: str | os.PathLike) -> int | None:

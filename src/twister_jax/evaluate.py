@@ -9,10 +9,8 @@ Impure: environments and files.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
-import logging
 import os
 import sys
 import typing
@@ -116,18 +114,6 @@ def _preset_env_workers(data: dict) -> int:
 # Evaluation.
 
 
-@contextlib.contextmanager
-def _quiet_absl():
-    """Hides orbax's informational warnings about read-only managers."""
-    log = logging.getLogger("absl")
-    level = log.level
-    log.setLevel(logging.ERROR)
-    try:
-        yield
-    finally:
-        log.setLevel(level)
-
-
 def evaluate_logdir(logdir: str, episodes: int | None = None, envs: int | None = None,
                     seed: int | None = None, video: bool = True,
                     workers: int | None = None) -> dict[str, Any]:
@@ -151,8 +137,7 @@ def evaluate_logdir(logdir: str, episodes: int | None = None, envs: int | None =
     ckpt_dir = os.path.join(logdir, "checkpoints")
     step = None
     if os.path.isdir(ckpt_dir):
-        with _quiet_absl():
-            ckpt = Checkpointer(ckpt_dir, read_only=True)
+        ckpt = Checkpointer(ckpt_dir, read_only=True)
         step = ckpt.latest_step()
     if step is None:
         raise UsageError(f"no checkpoint in {ckpt_dir}")

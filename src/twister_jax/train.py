@@ -330,8 +330,8 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     return final
 
 
-# The smallest value of each count of a run: below it a run would divide by zero, never train or
-# evaluate nothing.
+# The smallest value of each count of a run: below it a run would divide by zero, or train or
+# evaluate on nothing.
 MINIMUM = {"steps": 1, "num_envs": 1, "prefill": 0, "eval_every": 0,
            "eval_episodes": 1, "final_eval_episodes": 1, "eval_envs": 1, "env_workers": 0,
            "checkpoint_every": 1, "log_every": 1}
