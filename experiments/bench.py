@@ -1,8 +1,8 @@
 """Speed of one agent configuration on whatever device JAX finds, written to one JSON file.
 
-    python experiments/bench.py                          # the paper's agent, Pong's 6 actions
+    python experiments/bench.py                          # the GPU presets' agent, Pong's 6 actions
     python experiments/bench.py --preset debug --quick   # a CPU smoke run, a few steps of each
-    python experiments/bench.py --dtype bfloat16 --out experiments/results/bf16.json
+    python experiments/bench.py --dtype float32 --out experiments/results/fp32.json
 
 Measured (medians after warm-up; compilation is timed apart, as `compile_s`):
   train_step_ms     the jitted `Agent.train_step` on a synthetic B x T batch already on device
@@ -13,15 +13,19 @@ Measured (medians after warm-up; compilation is timed apart, as `compile_s`):
                     with --quick)
   imagine_forward_ms  imagination alone, forward only (not with --quick)
   compile_cached_s  the train step's compilation again from the persistent compilation cache
-  policy_step_ms    `Agent.policy_step` for 1 and 16 envs, action fetched to the host
+  policy_step_ms    `Agent.policy_step` for 1 env as training acts (sampled actions) and 16
+                    as evaluation does (greedy), action fetched to the host
   env_steps_per_s   atari:pong (1 env) and dmc:walker_run (4 envs), random actions
   eval_env          atari:pong as the atari100k preset evaluates: 16 envs in its env_workers
                     worker processes (2 with --quick), and the same 16 in one process
   agent_steps_per_s real training on atari:pong with `train.train`, prefill and compilation
-                    excluded; projected_100k_min extrapolates it to an Atari 100k run
-  train_step_flops  XLA's cost analysis of the compiled train step (a `lax.scan` body is counted
-                    once, not once per iteration); train_step_flops_jaxpr counts the matmul and
-                    convolution FLOPs of the traced step with every scan iteration
+                    excluded; projected_100k_min extrapolates it to an Atari 100k run, with the
+                    prefill, the evaluations and one compilation of the train step (compile_s)
+  train_step_flops_jaxpr  the matmul and convolution FLOPs of the traced train step, every scan
+                    iteration counted; train_step_flops is XLA's cost analysis of the compiled
+                    step, which on a GPU counts far less (13 and 30 % of the world-model update's
+                    jaxpr FLOPs on the H100 in float32 and bfloat16, a step without a scan), so
+                    the achieved TFLOP/s are those of the jaxpr count
 Impure (timers, environments, files): nothing here is meant to run under jit.
 """
 
@@ -70,7 +74,8 @@ PONG_ACTIONS = 6
 ENVS = {"atari:pong": 1, "dmc:walker_run": 4}  # benchmarked envs -> parallel sub-envs
 EVAL_ENV = "atari:pong"  # benchmarked in the evaluation configuration of the atari100k preset
 QUICK_EVAL_WORKERS = 2  # --quick: fewer worker processes to start
-POLICY_ENVS = (1, 16)
+POLICY_ENVS = {1: False, 16: True}  # env count -> greedy: training acts with 1, evaluation 16
+EVAL_VECTOR_STEPS = {False: 100, True: 4}  # timed vector steps of the eval envs, by --quick
 PONG_EPISODE_STEPS = 4000  # assumed agent steps of one evaluation episode of Pong
 TARGET_STEPS = 100_000
 
@@ -102,8 +107,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="prefill of the training run (default: the training preset's)")
     p.add_argument("--skip-env", nargs="*", default=[], metavar="ENV",
                    help="env families or names to skip, e.g. dmc or atari:pong")
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
-                   help="ModelConfig.compute_dtype of the networks")
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default=None,
+                   help="ModelConfig.compute_dtype of the networks (default: the preset's, "
+                        "paper: bfloat16 as the GPU presets train)")
     p.add_argument("--unroll", type=int, default=None,
                    help="ActorCriticConfig.unroll: imagination steps per scan iteration "
                         "(default: the preset's; paper: the whole horizon, as in training)")
@@ -123,13 +129,14 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     return args
 
 
-def agent_config(preset: str, dtype: str, unroll: int | None = None) -> AgentConfig:
-    """The agent that the GPU training presets use (`paper`) or the debug agent, with `dtype`
-    compute and, unless None, `unroll` imagination steps per scan iteration."""
+def agent_config(preset: str, dtype: str | None = None,
+                 unroll: int | None = None) -> AgentConfig:
+    """The agent that the GPU training presets use (`paper`) or the debug agent, with, unless
+    None, `dtype` compute and `unroll` imagination steps per scan iteration."""
     cfg = configs.gpu_agent() if preset == "paper" else configs.debug_agent()
+    model = cfg.model if dtype is None else dataclasses.replace(cfg.model, compute_dtype=dtype)
     ac = cfg.ac if unroll is None else dataclasses.replace(cfg.ac, unroll=unroll)
-    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, compute_dtype=dtype),
-                               ac=ac)
+    return dataclasses.replace(cfg, model=model, ac=ac)
 
 
 def synthetic_batch(rng: np.random.Generator, B: int, T: int, num_actions: int) -> Batch:
@@ -304,7 +311,7 @@ def bench_learning(agent: Agent, args, rng: np.random.Generator) -> dict[str, An
         "ac_step": (ac_step, (state, posterior, keys[0])),
         **{f"policy_step_{n}": (agent.policy_step, (
             state.wm_params, state.actor_params, agent.initial_policy_state(n), obs,
-            np.ones(n, bool), policy_keys[0], False)) for n, obs in policy_obs.items()},
+            np.ones(n, bool), policy_keys[0], POLICY_ENVS[n])) for n, obs in policy_obs.items()},
     }
     if not args.quick:  # the forward-only parts of the per-part table
         programs["wm_forward"] = (forward["wm_forward"], (state, batch, keys[0]))
@@ -352,14 +359,14 @@ def bench_learning(agent: Agent, args, rng: np.random.Generator) -> dict[str, An
 def bench_policy(agent: Agent, state: TrainState, obs: np.ndarray, keys: list,
                  warmup: int) -> float:
     """Median ms of one policy step for N envs (obs [N, 64, 64, 3] from the host), the action
-    fetched to the host."""
+    fetched to the host; greedy as POLICY_ENVS says for N."""
     num_envs = obs.shape[0]
     not_first = np.zeros(num_envs, bool)
 
     def step(carry, key):  # carry: (policy state, is_first [N])
         pstate, is_first = carry
         action, pstate = agent.policy_step(state.wm_params, state.actor_params, pstate, obs,
-                                           is_first, key, False)
+                                           is_first, key, POLICY_ENVS[num_envs])
         return (pstate, not_first), np.asarray(action)
 
     start = (agent.initial_policy_state(num_envs), np.ones(num_envs, bool))
@@ -369,11 +376,13 @@ def bench_policy(agent: Agent, state: TrainState, obs: np.ndarray, keys: list,
 
 def bench_env(name: str, num_envs: int, agent_steps: int, seed: int, workers: int = 0) -> float:
     """Agent steps per second of `name` with `num_envs` sub-envs and uniform random actions,
-    stepped in `workers` worker processes (0: in this one); the workers' start is not timed."""
+    stepped in `workers` worker processes (0: in this one); the workers' start and one warm-up
+    step are not timed."""
     env = make_env(name, num_envs, seed, workers)
     try:
         rng, spec = np.random.default_rng(seed), env.action_spec
         env.reset()
+        env.step(to_env_actions(random_actions(rng, num_envs, spec), spec.discrete))
         vector_steps = max(1, agent_steps // num_envs)
         start = time.perf_counter()
         for _ in range(vector_steps):
@@ -409,7 +418,7 @@ def bench_eval_env(args) -> dict[str, Any]:
     if EVAL_ENV in args.skip_env or EVAL_ENV.split(":")[0] in args.skip_env:
         info["error"] = "skipped"
         return info
-    steps = max(args.env_steps, 4 * run.eval_envs)  # at least 4 vector steps
+    steps = max(args.env_steps, EVAL_VECTOR_STEPS[args.quick] * run.eval_envs)
     try:
         info["agent_steps_per_s"] = bench_env(EVAL_ENV, run.eval_envs, steps, args.seed,
                                               workers)
@@ -467,9 +476,11 @@ def bench_training(agent_cfg: AgentConfig, args) -> dict[str, Any]:
 def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
                  pong_steps_per_s: float | None,
                  eval_steps_per_s: float | None = None,
-                 eval_workers: int | None = None) -> dict[str, Any]:
+                 eval_workers: int | None = None,
+                 compile_s: float | None = None) -> dict[str, Any]:
     """Minutes of an Atari 100k run of the atari100k schedule: prefill at the acting rate, the
-    rest at the measured training rate, and the periodic and final greedy evaluations.
+    rest at the measured training rate, the periodic and final greedy evaluations and, given
+    `compile_s`, one compilation of the train step (a run's first, with an empty cache).
 
     eval_steps_per_s: the Pong rate of the evaluation envs as the preset runs them (eval_envs
     in env_workers processes); without it, an evaluation vector step costs eval_envs steps of
@@ -499,17 +510,22 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
                      "step costs 1 / agent_steps_per_s; an evaluation runs ceil(episodes / "
                      "eval_envs) episodes per sub-env, each of episode_agent_steps vector "
                      "steps of policy_step_ms[eval_envs] + " + eval_source + "; "
+                     "compile_min is compile_s, the train step's compilation with an empty "
+                     "compilation cache (the policy and evaluation programs' are left out, and "
+                     "a rerun loads the train step in compile_cached_s); "
                      "checkpoints, replay saving and video writing are left out"
                      + ("" if pong_steps_per_s or eval_steps_per_s
                         else "; no Pong env rate: env time left out"),
         },
         "prefill_min": run.prefill * (policy_ms["1"] * 1e-3 + env_s) / 60,
         "eval_min": (periodic + final) * PONG_EPISODE_STEPS * eval_step_s / 60,
+        "compile_min": (compile_s or 0.0) / 60,
         "train_min": None, "total_min": None,
     }
     if agent_steps_per_s:
         out["train_min"] = (TARGET_STEPS - run.prefill) / agent_steps_per_s / 60
-        out["total_min"] = out["prefill_min"] + out["train_min"] + out["eval_min"]
+        out["total_min"] = (out["prefill_min"] + out["train_min"] + out["eval_min"]
+                            + out["compile_min"])
     return out
 
 
@@ -613,7 +629,7 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(cache_dir, ignore_errors=True)
     projection = project_100k(training["agent_steps_per_s"], learning["policy_step_ms"],
                               rates.get("atari:pong"), eval_env["agent_steps_per_s"],
-                              eval_env["workers"])
+                              eval_env["workers"], learning["compile_s"])
     result = {
         "device": device.device_kind,
         "backend": jax.default_backend(),
@@ -621,7 +637,7 @@ def main(argv: list[str] | None = None) -> int:
         "jax_version": jax.__version__,
         "python": platform.python_version(),
         "preset": args.preset,
-        "dtype": args.dtype,
+        "dtype": agent_cfg.model.compute_dtype,
         "unroll": agent_cfg.ac.unroll,
         "quick": args.quick,
         "command": " ".join(sys.argv),
@@ -647,9 +663,9 @@ def main(argv: list[str] | None = None) -> int:
         "section_s": section_s,
         "compilation_cache": "process-local, removed at exit" if cache_dir
                              else jax.config.jax_compilation_cache_dir,
-        "flops_note": "train_step_flops is XLA's cost analysis, which counts a lax.scan body "
-                      "once (imagination's horizon counts as one step); train_step_flops_jaxpr "
-                      "counts only dot_general and convolution FLOPs, every scan iteration",
+        "flops_note": "train_step_flops_jaxpr counts the dot_general and convolution FLOPs of "
+                      "the traced step, every scan iteration; train_step_flops is XLA's cost "
+                      "analysis of the compiled step, which on a GPU leaves much of that out",
     }
     out = pathlib.Path(args.out or ROOT / "experiments" / "results" /
                        f"bench-{slug(device.device_kind)}-{started:%Y-%m-%d}"

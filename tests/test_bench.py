@@ -15,6 +15,9 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+
+import bench  # noqa: E402
 
 NUMBERS = ("train_step_ms", "wm_step_ms", "ac_step_ms", "compile_s", "agent_steps_per_s",
            "projected_100k_min", "train_step_flops", "train_step_tflops",
@@ -39,7 +42,7 @@ def test_bench_quick_writes_its_json(tmp_path):
 
     for key in STRINGS:
         assert isinstance(result[key], str) and result[key], key
-    assert result["preset"] == "debug"
+    assert result["preset"] == "debug" and result["dtype"] == "float32"  # the debug agent's
     assert (result["B"], result["T"]) == (8, 16)
     assert "commit" in result and "dirty" in result
     for key in NUMBERS:
@@ -56,5 +59,27 @@ def test_bench_quick_writes_its_json(tmp_path):
     peak = result["peak_memory_gb"]
     assert peak is None if result["backend"] == "cpu" else peak > 0
     assert result["projection_100k"]["assumptions"]["episode_agent_steps"] > 0
+    assert result["projection_100k"]["compile_min"] == pytest.approx(result["compile_s"] / 60)
     assert result["projection_100k"]["assumptions"]["env_workers"] == eval_env["workers"]
     assert result["wm_forward_ms"] is None and result["imagine_forward_ms"] is None  # --quick
+
+
+def test_projection_of_a_100k_run_by_hand():
+    """The atari100k schedule (100k steps, 6,400 of prefill, 10 evaluations of 8 episodes and a
+    final one of 100 over 16 envs, 4,000-step episodes) at made-up rates, minute by minute."""
+    p = bench.project_100k(agent_steps_per_s=100.0, policy_ms={"1": 2.0, "16": 4.0},
+                           pong_steps_per_s=1000.0, eval_steps_per_s=1600.0, eval_workers=8,
+                           compile_s=120.0)
+    assert p["prefill_min"] == pytest.approx(6400 * (0.002 + 0.001) / 60)  # 0.32
+    assert p["train_min"] == pytest.approx(93_600 / 100 / 60)  # 15.6
+    # 10 periodic evaluations of ceil(8 / 16) = 1 episode a sub-env and a final one of
+    # ceil(100 / 16) = 7: 17 episodes of 4,000 vector steps of 4 ms + 16 env steps at 1,600/s.
+    assert p["eval_min"] == pytest.approx(17 * 4000 * (0.004 + 0.01) / 60)  # 15.867
+    assert p["compile_min"] == 2.0
+    assert p["total_min"] == pytest.approx(0.32 + 15.6 + 17 * 4000 * 0.014 / 60 + 2.0)
+    assert p["assumptions"]["env_workers"] == 8
+    # Without the env workers' rate, an evaluation step costs 16 steps of the one-env rate.
+    single = bench.project_100k(100.0, {"1": 2.0, "16": 4.0}, 1000.0)
+    assert single["eval_min"] == pytest.approx(17 * 4000 * (0.004 + 16 * 0.001) / 60)
+    assert single["compile_min"] == 0.0 and bench.project_100k(None, {"1": 2.0, "16": 4.0},
+                                                               1000.0)["total_min"] is None
