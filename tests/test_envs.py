@@ -14,9 +14,11 @@ from twister_jax.envs.atari import (
     ATARI100K_SCORES,
     AtariEnv,
     atari_from_seeds,
+    has_reference_scores,
     human_normalized_score,
 )
 from twister_jax.envs.base import sub_seeds
+from twister_jax.train import score_entry
 
 
 def assert_pixels(ts, n):
@@ -142,6 +144,15 @@ def test_atari100k_scores():
     assert human_normalized_score("jamesbond", 29) == 0.0
     with pytest.raises(ValueError, match="space_invaders"):
         human_normalized_score("space_invaders", 0)
+    assert has_reference_scores("jamesbond") and not has_reference_scores("space_invaders")
+
+
+def test_score_entry_of_a_game_outside_atari100k():
+    """Any ALE game trains; only the 26 with reference scores get a human-normalised score."""
+    assert "human_normalized" not in score_entry("atari:space_invaders", [10.0, 20.0])
+    entry = score_entry("atari:jamesbond", [29.0, 29.0])
+    assert entry["human_normalized"] == 0.0 and entry["return_mean"] == 29.0
+    assert "human_normalized" not in score_entry("builtin:catch", [1.0])
 
 
 # ------------------------------------------------------------------------------------------ DMC

@@ -108,7 +108,7 @@ class Checkpointer:
 
         state: a pytree of arrays (uint32 or typed PRNG keys included). meta: a JSON-able dict;
         it comes back from `restore` through JSON, so tuples return as lists. replay: a
-        `Replay`, written to `<directory>/replay.npz` first. Blocks until the checkpoint is
+        `Replay`, written to `replay_path(step)` first. Blocks until the checkpoint is
         complete on disk, then deletes all but the newest `keep` checkpoints.
         """
         if self.read_only:

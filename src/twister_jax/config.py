@@ -219,7 +219,8 @@ class TrainConfig:
     checkpoint_every: int = 10_000
     """Agent steps between checkpoints (one is always written at the end)."""
     log_every: int = 250
-    """Updates between metric fetches from the device (the only host syncs of training)."""
+    """Updates between metric fetches from the device (with one at each checkpoint, the only host
+    syncs of training)."""
     save_replay: bool = True
     """Save the replay with each checkpoint, so that a resumed run goes on training on the data
     gathered until then (without it, the replay is refilled from scratch). Either way a resumed
@@ -265,7 +266,7 @@ def dmc(env: str = "dmc:walker_run") -> TrainConfig:
 def debug(env: str = "builtin:catch") -> TrainConfig:
     """A few minutes on 2 CPU cores: the debug agent, 1 update per agent step on batches of
     4 x 8 (on a CPU more updates beat bigger batches; catch episodes last 3 steps), 1,800 steps.
-    On builtin:catch the greedy return goes from the random policy's -0.5 to +0.8 to +1 (seeds 0
+    On builtin:catch the greedy return goes from the random policy's -0.5 to +0.78 to +1 (seeds 0
     to 3; at 1,200 steps seed 0 was at +0.25, below the tests' bar of +0.5)."""
     dmc_like = env.startswith("dmc:")
     return TrainConfig(env=env, preset="debug", steps=1_800, num_envs=4 if dmc_like else 1,

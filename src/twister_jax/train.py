@@ -3,7 +3,8 @@
 The host loop (impure: environments, replay, logs, checkpoints) around the jitted steps. Each
 iteration acts in the training envs with the jitted policy step, dispatches the updates the
 train ratio has earned (asynchronously), samples the next batch and steps the envs while the
-device computes. Metrics are fetched from the device every `log_every` updates only.
+device computes. Metrics are fetched from the device every `log_every` updates and at each
+checkpoint only.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from twister_jax.checkpoint import (
 )
 from twister_jax.config import TrainConfig
 from twister_jax.envs import ENV_FAMILIES, make_env
-from twister_jax.envs.atari import human_normalized_score
+from twister_jax.envs.atari import has_reference_scores, human_normalized_score
 from twister_jax.envs.base import VecEnv
 from twister_jax.logs import Logger, open_loop_grid
 from twister_jax.networks import preprocess_action
@@ -116,7 +117,7 @@ def score_entry(env_name: str, returns: list[float]) -> dict[str, float]:
     entry = {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
              "episodes": len(returns)}
     family, task = env_name.split(":", 1)
-    if family == "atari":
+    if family == "atari" and has_reference_scores(task):  # other ALE games have none
         entry["human_normalized"] = human_normalized_score(task, entry["return_mean"])
     return entry
 

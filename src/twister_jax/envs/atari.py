@@ -90,6 +90,11 @@ def canonical_game(game: str) -> str:
     return name
 
 
+def has_reference_scores(game: str) -> bool:
+    """Whether `game` (or its alias) is one of the Atari 100k games with random and human scores."""
+    return _ALIASES.get(game, game) in ATARI100K_SCORES
+
+
 def human_normalized_score(game: str, score: float) -> float:
     """(score - random) / (human - random), with the reference scores of the paper's table."""
     name = _ALIASES.get(game, game)
