@@ -496,7 +496,8 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
         eval_env_s = run.eval_envs * env_s
         eval_source = "eval_envs Pong env steps at the one-env rate, one after the other"
     eval_step_s = policy_ms[str(run.eval_envs)] * 1e-3 + eval_env_s
-    periodic = (TARGET_STEPS // run.eval_every) * math.ceil(run.eval_episodes / run.eval_envs)
+    # Periodic evaluations before the last step (at the last one only the final one runs).
+    periodic = ((TARGET_STEPS - 1) // run.eval_every) * math.ceil(run.eval_episodes / run.eval_envs)
     final = math.ceil(run.final_eval_episodes / run.eval_envs)
     out = {
         "assumptions": {

@@ -65,21 +65,22 @@ def test_bench_quick_writes_its_json(tmp_path):
 
 
 def test_projection_of_a_100k_run_by_hand():
-    """The atari100k schedule (100k steps, 6,400 of prefill, 10 evaluations of 8 episodes and a
-    final one of 100 over 16 envs, 4,000-step episodes) at made-up rates, minute by minute."""
+    """The atari100k schedule (100k steps, 6,400 of prefill, 9 evaluations of 8 episodes, at
+    10k to 90k, and a final one of 100, over 16 envs, 4,000-step episodes) at made-up rates,
+    minute by minute."""
     p = bench.project_100k(agent_steps_per_s=100.0, policy_ms={"1": 2.0, "16": 4.0},
                            pong_steps_per_s=1000.0, eval_steps_per_s=1600.0, eval_workers=8,
                            compile_s=120.0)
     assert p["prefill_min"] == pytest.approx(6400 * (0.002 + 0.001) / 60)  # 0.32
     assert p["train_min"] == pytest.approx(93_600 / 100 / 60)  # 15.6
-    # 10 periodic evaluations of ceil(8 / 16) = 1 episode a sub-env and a final one of
-    # ceil(100 / 16) = 7: 17 episodes of 4,000 vector steps of 4 ms + 16 env steps at 1,600/s.
-    assert p["eval_min"] == pytest.approx(17 * 4000 * (0.004 + 0.01) / 60)  # 15.867
+    # 9 periodic evaluations of ceil(8 / 16) = 1 episode a sub-env and a final one of
+    # ceil(100 / 16) = 7: 16 episodes of 4,000 vector steps of 4 ms + 16 env steps at 1,600/s.
+    assert p["eval_min"] == pytest.approx(16 * 4000 * (0.004 + 0.01) / 60)  # 14.933
     assert p["compile_min"] == 2.0
-    assert p["total_min"] == pytest.approx(0.32 + 15.6 + 17 * 4000 * 0.014 / 60 + 2.0)
+    assert p["total_min"] == pytest.approx(0.32 + 15.6 + 16 * 4000 * 0.014 / 60 + 2.0)
     assert p["assumptions"]["env_workers"] == 8
     # Without the env workers' rate, an evaluation step costs 16 steps of the one-env rate.
     single = bench.project_100k(100.0, {"1": 2.0, "16": 4.0}, 1000.0)
-    assert single["eval_min"] == pytest.approx(17 * 4000 * (0.004 + 16 * 0.001) / 60)
+    assert single["eval_min"] == pytest.approx(16 * 4000 * (0.004 + 16 * 0.001) / 60)
     assert single["compile_min"] == 0.0 and bench.project_100k(None, {"1": 2.0, "16": 4.0},
                                                                1000.0)["total_min"] is None

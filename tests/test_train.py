@@ -226,6 +226,9 @@ def test_several_envs_wait_for_a_window_in_every_stream(tmp_path):
     assert json.loads((logdir / "final.json").read_text())["updates"] == 10
     assert [row["updates"] for row in read_jsonl(logdir / "metrics.jsonl")] == list(range(1, 11))
     assert sorted(p.name for p in (logdir / "images").iterdir()) == ["open_loop_24.png"]
+    # The periodic evaluation due at the last step gives way to the final one.
+    assert [(row["step"], row["final"]) for row in read_jsonl(logdir / "scores.jsonl")] == [
+        (12, 0.0), (24, 1.0)]
 
 
 @pytest.mark.slow(seconds=80)

@@ -205,7 +205,8 @@ class TrainConfig:
     replay_capacity: int = 1_000_000
     """Replay capacity in agent steps, over all training envs."""
     eval_every: int = 10_000
-    """Agent steps between periodic greedy evaluations (0: none)."""
+    """Agent steps between periodic greedy evaluations (0: none); at the last step only the
+    final evaluation runs."""
     eval_episodes: int = 8
     """Episodes of each periodic evaluation."""
     final_eval_episodes: int = 100

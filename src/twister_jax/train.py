@@ -316,7 +316,8 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
 
             if cfg.eval_every and counters["agent_steps"] // cfg.eval_every > last_eval:
                 last_eval = counters["agent_steps"] // cfg.eval_every
-                run_eval(final=False)
+                if counters["agent_steps"] < cfg.steps:  # at the end, the final one stands in
+                    run_eval(final=False)
             if counters["agent_steps"] // cfg.checkpoint_every > last_ckpt:
                 last_ckpt = counters["agent_steps"] // cfg.checkpoint_every
                 save_checkpoint()
