@@ -511,8 +511,9 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
                      "step costs 1 / agent_steps_per_s; an evaluation runs ceil(episodes / "
                      "eval_envs) episodes per sub-env, each of episode_agent_steps vector "
                      "steps of policy_step_ms[eval_envs] + " + eval_source + "; "
-                     "compile_min is compile_s, the train step's compilation with an empty "
-                     "compilation cache (the policy and evaluation programs' are left out, and "
+                     "compile_min is compile_s, the train step's compilation, with an empty "
+                     "compilation cache only if the cache was empty when bench.py started (the "
+                     "policy and evaluation programs' are left out, and "
                      "a rerun loads the train step in compile_cached_s); "
                      "checkpoints, replay saving and video writing are left out"
                      + ("" if pong_steps_per_s or eval_steps_per_s

@@ -39,24 +39,22 @@ def test_resumed_logger_appends(tmp_path):
     assert rows == [{"step": 1, "a": 1.0}, {"step": 3, "a": 3.0}]
 
 
-def test_rewound_logger_drops_what_came_after_the_sizes(tmp_path):
-    """The rows written after `sizes()` (a line cut short among them) and a stream started after
-    it are gone from a Logger given those sizes; what came before stays, and appends go on."""
+def test_purge_step_drops_the_rows_from_it_on(tmp_path):
+    """A resumed run's Logger: every stream loses its rows from purge_step on and a line cut short
+    by the crash; what came before stays, and appends go on after it."""
     with Logger(tmp_path, tensorboard=False) as log:
-        log.scalars(1, {"a": 1.0})
-        log.scalars(1, {"r": 5.0}, stream="episodes")
-        sizes = log.sizes()
-        assert sizes == {"episodes": 22, "metrics": 22}  # one line each
-        log.scalars(2, {"a": 2.0})
-        log.scalars(2, {"s": 0.5}, stream="scores")
+        for step in (1, 2, 3):
+            log.scalars(step, {"a": float(step)})
+        log.scalars(2, {"r": 5.0}, stream="episodes")
+        log.scalars(3, {"s": 0.5}, stream="scores")
     with open(tmp_path / "metrics.jsonl", "a") as f:
-        f.write('{"step": 3, "a"')
-    with Logger(tmp_path, tensorboard=False, rewind=sizes) as log:
-        assert log.sizes() == sizes
-        log.scalars(2, {"a": 20.0})
-    assert read_jsonl(tmp_path / "metrics.jsonl") == [{"step": 1, "a": 1.0}, {"step": 2, "a": 20.0}]
-    assert read_jsonl(tmp_path / "episodes.jsonl") == [{"step": 1, "r": 5.0}]
-    assert not (tmp_path / "scores.jsonl").exists()
+        f.write('{"step": 1, "a"')
+    with Logger(tmp_path, tensorboard=False, purge_step=3) as log:
+        log.scalars(3, {"a": 30.0})
+    assert read_jsonl(tmp_path / "metrics.jsonl") == [
+        {"step": 1, "a": 1.0}, {"step": 2, "a": 2.0}, {"step": 3, "a": 30.0}]
+    assert read_jsonl(tmp_path / "episodes.jsonl") == [{"step": 2, "r": 5.0}]
+    assert read_jsonl(tmp_path / "scores.jsonl") == []
 
 
 def test_video_is_a_readable_gif(tmp_path):

@@ -177,9 +177,9 @@ def test_tiny_run_writes_its_logs(trained):
 
 @CATCH_RUNS
 def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplog):
-    """The tiny run resumed from its checkpoint at 52 to 78: the final evaluation row written
-    after that checkpoint is gone, the metrics go on without a repeated update, and the resumed
-    envs start other episodes than the run's first ones (same seed, same steps otherwise)."""
+    """The tiny run resumed from its checkpoint at 52 to 78: its final evaluation (at 52) stays,
+    the metrics go on without a repeated update, and the resumed envs start other episodes than
+    the run's first ones (same seed, same steps otherwise)."""
     logdir = tmp_path / "run"
     shutil.copytree(trained, logdir)
     with caplog.at_level(logging.WARNING):
@@ -187,7 +187,7 @@ def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplo
     assert not caplog.records  # orbax's notes on a read-only manager are hidden
     assert [row["updates"] for row in read_jsonl(logdir / "metrics.jsonl")] == list(range(1, 48))
     assert [(row["step"], row["final"]) for row in read_jsonl(logdir / "scores.jsonl")] == [
-        (78, 1.0)]
+        (52, 1.0), (78, 1.0)]
     with np.load(logdir / "checkpoints" / "replay-78.npz") as data:
         obs, is_first = data["obs"][0], data["is_first"][0]
     assert len(obs) == 78 and is_first[52]
@@ -338,6 +338,9 @@ BAD_INPUTS = {
     "no checkpoint interval": ({"checkpoint-every": 0}, ["--checkpoint-every must be at least 1"]),
     "no log interval": ({"log-every": 0}, ["--log-every must be at least 1, got 0"]),
     "negative train ratio": ({"updates-per-step": -1}, ["--updates-per-step", "got -1"]),
+    "infinite train ratio": ({"updates-per-step": "inf"}, ["--updates-per-step", "got inf"]),
+    "prefill beyond the replay": ({"prefill": 100, "replay-capacity": 64},
+                                  ["--prefill 100", "(64 steps)"]),
     "replay below a window": ({"replay-capacity": 7}, ["--replay-capacity 7", "holds 7 steps",
                                                        "agent.seq_len 8"]),
 }

@@ -45,6 +45,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 REPLAY_PREFIX = "replay-"  # replay-<step>.npz, and replay-<step>.npz.<random>.tmp while written
+# (tmp<random>.tmp before the replay files were named by step)
 LEGACY_REPLAY_FILE = "replay.npz"  # the one replay file of checkpoints whose record names none
 CONFIG_FILE = "config.json"
 _STATE, _RECORD = "state", "meta"  # orbax item names inside each step folder
@@ -203,7 +204,7 @@ class Checkpointer:
     def _remove_replay_files(self, keep: str | None, temporary_only: bool = False) -> None:
         """Deletes the replay files here but `keep` (a file name), or only the temporary ones."""
         for name in os.listdir(self.directory):
-            temporary = name.startswith(REPLAY_PREFIX) and name.endswith(".tmp")
+            temporary = name.startswith((REPLAY_PREFIX, "tmp")) and name.endswith(".tmp")
             saved = (name.startswith(REPLAY_PREFIX) and name.endswith(".npz")
                      or name == LEGACY_REPLAY_FILE)
             if name != keep and (temporary or (saved and not temporary_only)):

@@ -9,9 +9,9 @@
 Files under `logdir`: `<stream>.jsonl` (one JSON object per line, `{"step": s, name: value}`,
 non-finite values as null, opened for appending so a resumed run goes on in the same files),
 `tb/` (TensorBoard events, tensorboardX), `videos/<name>_<step>.gif` and
-`images/<name>_<step>.png`. A checkpoint records `sizes()`; the resumed run's Logger gets them as
-`rewind` and `purge_step` one past the checkpoint's step, so that the rows and TensorBoard events
-that the stopped run wrote after its checkpoint are dropped instead of appearing twice.
+`images/<name>_<step>.png`. A resumed run's Logger gets `purge_step` one past the checkpoint's
+step, so that the rows and TensorBoard events that the stopped run wrote after its checkpoint are
+dropped instead of appearing twice.
 """
 
 from __future__ import annotations
@@ -32,20 +32,17 @@ class Logger:
     """Appends scalars to jsonl files and TensorBoard; writes GIF videos and PNG images."""
 
     def __init__(self, logdir: str | os.PathLike, tensorboard: bool = True,
-                 purge_step: int | None = None, rewind: dict[str, int] | None = None):
-        """purge_step: on resume, TensorBoard hides events of earlier runs from this step on.
-        rewind: on resume, the `sizes()` recorded at the checkpoint: each `<stream>.jsonl` is cut
-        back to its size then, and one that did not exist then is deleted."""
+                 purge_step: int | None = None):
+        """purge_step: on resume, the rows of every `<stream>.jsonl` from this step on are
+        deleted (and unreadable lines, such as one cut short by a crash), and TensorBoard hides
+        the earlier runs' events from this step on."""
         self.logdir = os.fspath(logdir)
         os.makedirs(self.logdir, exist_ok=True)
         self._files: dict[str, Any] = {}
-        if rewind is not None:
-            for stream, size in self.sizes().items():
-                path = os.path.join(self.logdir, f"{stream}.jsonl")
-                if stream not in rewind:
-                    os.remove(path)
-                elif size > rewind[stream]:
-                    os.truncate(path, rewind[stream])
+        if purge_step is not None:
+            for name in sorted(os.listdir(self.logdir)):
+                if name.endswith(".jsonl"):
+                    _purge_jsonl(os.path.join(self.logdir, name), purge_step)
         self._tb = None
         if tensorboard:
             from tensorboardX import SummaryWriter
@@ -103,13 +100,6 @@ class Logger:
             self._tb.add_image(tag, array, int(step), dataformats="HWC")
         return path
 
-    def sizes(self) -> dict[str, int]:
-        """Bytes written so far to every `<stream>.jsonl` of the logdir, by stream name."""
-        for f in self._files.values():
-            f.flush()
-        return {name[:-len(".jsonl")]: os.path.getsize(os.path.join(self.logdir, name))
-                for name in sorted(os.listdir(self.logdir)) if name.endswith(".jsonl")}
-
     def flush(self) -> None:
         for f in self._files.values():
             f.flush()
@@ -149,6 +139,23 @@ class Logger:
         folder = os.path.join(self.logdir, folder)
         os.makedirs(folder, exist_ok=True)
         return os.path.join(folder, filename)
+
+
+def _purge_jsonl(path: str, purge_step: int) -> None:
+    """Rewrites a jsonl file (tmp + os.replace) without its rows at `purge_step` or later."""
+    kept = []
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(row, dict) and row.get("step", purge_step) < purge_step:
+                kept.append(line if line.endswith("\n") else line + "\n")
+    tmp = f"{path}.tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.writelines(kept)
+    os.replace(tmp, path)
 
 
 def _finite_or_none(x: float) -> float | None:

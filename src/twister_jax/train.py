@@ -225,9 +225,10 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
         print(f"resuming {logdir} at agent step {counters['agent_steps']}", file=sys.stderr)
     write_run_config(logdir, run_config)
 
-    # A resumed run drops the rows and events that the stopped run wrote after its checkpoint.
-    logger = Logger(logdir, purge_step=None if resume_step is None else resume_step + 1,
-                    rewind=meta.get("log_sizes"))
+    # A resumed run drops the rows and events that the stopped run wrote after its checkpoint:
+    # every row of an iteration is logged at the step that the iteration reaches, so those after
+    # checkpoint s are at steps above s, and those before at s or below.
+    logger = Logger(logdir, purge_step=None if resume_step is None else resume_step + 1)
     metrics_buf = MetricBuffer()
     prefill = max(cfg.prefill, cfg.agent.seq_len * cfg.num_envs)  # a window in every stream
     pstate = agent.initial_policy_state(cfg.num_envs)
@@ -240,17 +241,16 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
 
     def save_checkpoint():
         flush()
-        meta = {"counters": counters, "host_rng": numpy_rng_state(host_rng),
-                "log_sizes": logger.sizes()}
+        meta = {"counters": counters, "host_rng": numpy_rng_state(host_rng)}
         ckpt.save(counters["agent_steps"], state, meta, replay if cfg.save_replay else None)
 
-    def flush():
+    def flush(step: int | None = None):
         fetched = metrics_buf.fetch()
         if fetched:
             update, values = fetched
             fps = (counters["agent_steps"] - start_steps) / max(time.time() - start_time, 1e-6)
-            logger.scalars(counters["agent_steps"], {**values, "updates": update,
-                                                     "agent_steps_per_s": fps})
+            logger.scalars(counters["agent_steps"] if step is None else step,
+                           {**values, "updates": update, "agent_steps_per_s": fps})
             bar.set_postfix(loss=f"{values['wm/loss']:.1f}", refresh=False)
 
     def run_eval(final: bool):
@@ -300,9 +300,10 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
                     counters["update_credit"] -= 1.0
                     next_batch = to_device(replay.sample(cfg.agent.batch_size))
                     if counters["updates"] % cfg.log_every == 0:
-                        flush()
+                        flush(counters["agent_steps"] + cfg.num_envs)  # the step being taken
 
             ts = env.step(to_env_actions(action, spec.discrete))
+            counters["agent_steps"] += cfg.num_envs
             ep_return += ts.reward
             ep_length += ~ts.is_first  # an automatic reset's step is no step of an episode
             for i in np.flatnonzero(ts.is_last):
@@ -311,7 +312,6 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
                                                          "train/length": ep_length[i]},
                                stream="episodes")
                 ep_return[i], ep_length[i] = 0.0, 0
-            counters["agent_steps"] += cfg.num_envs
             bar.update(cfg.num_envs)
 
             if cfg.eval_every and counters["agent_steps"] // cfg.eval_every > last_eval:
@@ -340,19 +340,23 @@ MINIMUM = {"steps": 1, "num_envs": 1, "prefill": 0, "eval_every": 0,
 
 
 def check_counts(cfg: TrainConfig) -> None:
-    """Raises UsageError, naming the flag, for a count below its minimum, a negative ratio or a
-    replay that cannot hold one training window per env."""
+    """Raises UsageError, naming the flag, for a count below its minimum, a negative or infinite
+    ratio, or a replay that cannot hold one training window per env or the prefill."""
     for name, low in MINIMUM.items():
         value = getattr(cfg, name)
         if value < low:
             raise UsageError(f"--{name.replace('_', '-')} must be at least {low}, got {value}")
-    if not cfg.updates_per_step >= 0:  # NaN included
-        raise UsageError(f"--updates-per-step must be at least 0, got {cfg.updates_per_step}")
+    if not 0 <= cfg.updates_per_step < math.inf:  # NaN included
+        raise UsageError(f"--updates-per-step must be finite and at least 0, got "
+                         f"{cfg.updates_per_step}")
     rows = cfg.replay_capacity // cfg.num_envs
     if rows < cfg.agent.seq_len:
         raise UsageError(f"--replay-capacity {cfg.replay_capacity} over {cfg.num_envs} envs "
                          f"holds {rows} steps per env, fewer than agent.seq_len "
                          f"{cfg.agent.seq_len}")
+    if cfg.prefill > rows * cfg.num_envs:
+        raise UsageError(f"--prefill {cfg.prefill} is more than the replay holds "
+                         f"({rows * cfg.num_envs} steps): training would never start")
 
 
 # ---------------------------------------------------------------------------------------------
