@@ -212,7 +212,6 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     host_rng = np.random.default_rng(cfg.seed)
     ckpt = Checkpointer(ckpt_dir)
     counters = {"agent_steps": 0, "updates": 0, "episodes": 0, "update_credit": 0.0}
-    meta = {}
     if resume_step is not None:
         try:
             state, meta = ckpt.restore(state, step=resume_step)
