@@ -265,12 +265,13 @@ def test_replay_files_kept_and_deleted(tmp_path):
         ckpt.save(3, make_state(), {})
         assert not list(tmp_path.glob("replay*"))
         assert not ckpt.restore_replay(make_replay(0))
-    orphan = tmp_path / "replay-4.npz.abc123.tmp"
-    orphan.write_bytes(b"partial")
+    orphans = [tmp_path / "replay-4.npz.abc123.tmp", tmp_path / "tmpk2x9f1q0.tmp"]  # new, old
+    for orphan in orphans:
+        orphan.write_bytes(b"partial")
     Checkpointer(tmp_path, read_only=True).close()
-    assert orphan.exists()
+    assert all(orphan.exists() for orphan in orphans)
     Checkpointer(tmp_path).close()
-    assert not orphan.exists()
+    assert not any(orphan.exists() for orphan in orphans)
 
 
 def test_numpy_rng_state_round_trip(tmp_path):
