@@ -143,15 +143,8 @@ class Logger:
 
 def _purge_jsonl(path: str, purge_step: int) -> None:
     """Rewrites a jsonl file (tmp + os.replace) without its rows at `purge_step` or later."""
-    kept = []
-    with open(path, encoding="utf-8") as f:
-        for line in f:
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(row, dict) and row.get("step", purge_step) < purge_step:
-                kept.append(line if line.endswith("\n") else line + "\n")
+    kept = [line if line.endswith("\n") else line + "\n" for _, line, row in _parsed_lines(path)
+            if isinstance(row, dict) and row.get("step", purge_step) < purge_step]
     tmp = f"{path}.tmp"
     with open(tmp, "w", encoding="utf-8") as f:
         f.writelines(kept)
@@ -173,15 +166,24 @@ def _to_uint8(x: Any) -> np.ndarray:
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
     """The rows of a jsonl file; blank lines are skipped, unreadable ones skipped with a warning."""
     rows = []
+    for number, _, row in _parsed_lines(path):
+        if row is None:
+            warnings.warn(f"{path}:{number}: not JSON, skipped", stacklevel=2)
+        else:
+            rows.append(row)
+    return rows
+
+
+def _parsed_lines(path: str | os.PathLike):
+    """(line number, line, its JSON value or None when unreadable) of each non-blank line."""
     with open(path, encoding="utf-8") as f:
         for number, line in enumerate(f, 1):
             if not line.strip():
                 continue
             try:
-                rows.append(json.loads(line))
+                yield number, line, json.loads(line)
             except json.JSONDecodeError:
-                warnings.warn(f"{path}:{number}: not JSON, skipped", stacklevel=2)
-    return rows
+                yield number, line, None
 
 
 def open_loop_grid(truth: np.ndarray, model: np.ndarray, context: int,

@@ -97,12 +97,11 @@ def has_reference_scores(game: str) -> bool:
 
 def human_normalized_score(game: str, score: float) -> float:
     """(score - random) / (human - random), with the reference scores of the paper's table."""
-    name = _ALIASES.get(game, game)
-    if name not in ATARI100K_SCORES:
+    if not has_reference_scores(game):
         raise ValueError(
             f"no reference scores for {game!r}; choose one of: {', '.join(ATARI100K_GAMES)}"
         )
-    ref = ATARI100K_SCORES[name]
+    ref = ATARI100K_SCORES[_ALIASES.get(game, game)]
     return (score - ref.random) / (ref.human - ref.random)
 
 
