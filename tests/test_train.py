@@ -198,6 +198,18 @@ def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplo
 
 
 @CATCH_RUNS
+def test_a_run_stopped_before_its_first_checkpoint_starts_over(tmp_path, trained):
+    """The tiny run's logdir without its checkpoints, as a run killed before its first one leaves
+    it: the same run, to step 40, trains from step 0 and keeps none of the earlier rows."""
+    logdir = tmp_path / "run"
+    shutil.copytree(trained, logdir)
+    shutil.rmtree(logdir / "checkpoints")
+    train.train(train.parse_config(tiny_args(steps=40, checkpoint_every=26, logdir=logdir)))
+    assert [row["updates"] for row in read_jsonl(logdir / "metrics.jsonl")] == list(range(1, 10))
+    assert [row["step"] for row in read_jsonl(logdir / "scores.jsonl")] == [40]
+
+
+@CATCH_RUNS
 def test_evaluation_video_ends_with_the_last_frame(trained):
     """A catch episode is 3 steps: its video has the first frame, the ball falling, and the last
     one, with the ball in the paddle's row."""

@@ -226,8 +226,9 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
 
     # A resumed run drops the rows and events that the stopped run wrote after its checkpoint:
     # every row of an iteration is logged at the step that the iteration reaches, so those after
-    # checkpoint s are at steps above s, and those before at s or below.
-    logger = Logger(logdir, purge_step=None if resume_step is None else resume_step + 1)
+    # checkpoint s are at steps above s, and those before at s or below. A run without a
+    # checkpoint starts over, so it drops the rows of one that stopped before its first.
+    logger = Logger(logdir, purge_step=0 if resume_step is None else resume_step + 1)
     metrics_buf = MetricBuffer()
     prefill = max(cfg.prefill, cfg.agent.seq_len * cfg.num_envs)  # a window in every stream
     pstate = agent.initial_policy_state(cfg.num_envs)
