@@ -281,14 +281,14 @@ def test_strided_conv_transpose_bfloat16():
 
 def test_paper_parameter_counts():
     """The original built for Pong: world model 41,299,075 (about 19M in the CPC heads), actor
-    1,053,702, critic 1,181,439."""
+    1,053,702, critic 1,181,439. Ours has the same actor and critic and a world model 1,536
+    parameters (0.004 %) smaller, a gap whose place the notes do not let us find; the counts are
+    pinned so that any change to the architecture shows here."""
     agent = make_agent(AgentConfig(), ActionSpec(True, 6))
     state = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
-    wm = count(state.wm_params)
-    assert abs(wm - 41_299_075) / 41_299_075 < 0.05, wm
+    assert count(state.wm_params) == 41_299_075 - 1_536
     parts = component_counts(state.wm_params)
-    cpc = parts["cpc_predictors"] + parts["cpc_representations"]
-    assert 18e6 < cpc < 20e6, cpc
+    assert parts["cpc_predictors"] + parts["cpc_representations"] == 18_508_800
     assert count(state.actor_params) == 1_053_702
     assert count(state.critic_params) == 1_181_439
 
