@@ -228,8 +228,11 @@ def test_evaluation_video_ends_with_the_last_frame(trained):
 def test_several_envs_wait_for_a_window_in_every_stream(tmp_path):
     """Two training envs and a prefill shorter than a window: updates start once each env's
     stream holds seq_len (8) steps, at agent step 16, two per loop step of 2 agent steps; the
-    evaluation at step 12 draws no open-loop figure (no window yet) and the one at 24 does."""
+    evaluation at step 12 draws no open-loop figure (no window yet) and the one at 24 does.
+    The logdir is new to the run, so a jsonl file already in it is left as it was."""
     logdir = tmp_path / "run"
+    logdir.mkdir()
+    (logdir / "notes.jsonl").write_text('{"step": 3}\n')
     args = tiny_args(steps=24, num_envs=2, prefill=4, eval_every=12, eval_episodes=2,
                      checkpoint_every=24, logdir=logdir)
     args[args.index("--no-video")] = "--video"
@@ -241,6 +244,7 @@ def test_several_envs_wait_for_a_window_in_every_stream(tmp_path):
     # The periodic evaluation due at the last step gives way to the final one.
     assert [(row["step"], row["final"]) for row in read_jsonl(logdir / "scores.jsonl")] == [
         (12, 0.0), (24, 1.0)]
+    assert (logdir / "notes.jsonl").read_text() == '{"step": 3}\n'
 
 
 @pytest.mark.slow(seconds=80)

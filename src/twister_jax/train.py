@@ -195,8 +195,8 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     os.makedirs(logdir, exist_ok=True)
     run_config = config_to_dict(dataclasses.replace(cfg, logdir=logdir))
     try:  # config.json is written only once the checkpoint too is known to fit
-        check_run_config(logdir, run_config, write=False,
-                         keys_that_may_differ=KEYS_THAT_MAY_DIFFER_ON_RESUME)
+        same_run = check_run_config(logdir, run_config, write=False,
+                                    keys_that_may_differ=KEYS_THAT_MAY_DIFFER_ON_RESUME)
     except RunMismatch as e:
         raise UsageError(f"{logdir} belongs to a different run: {e}") from None
 
@@ -226,9 +226,13 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
 
     # A resumed run drops the rows and events that the stopped run wrote after its checkpoint:
     # every row of an iteration is logged at the step that the iteration reaches, so those after
-    # checkpoint s are at steps above s, and those before at s or below. A run without a
+    # checkpoint s are at steps above s, and those before at s or below. The same run without a
     # checkpoint starts over, so it drops the rows of one that stopped before its first.
-    logger = Logger(logdir, purge_step=0 if resume_step is None else resume_step + 1)
+    if resume_step is not None:
+        purge_step = resume_step + 1
+    else:
+        purge_step = 0 if same_run else None  # a logdir new to the run: its files are not ours
+    logger = Logger(logdir, purge_step=purge_step)
     metrics_buf = MetricBuffer()
     prefill = max(cfg.prefill, cfg.agent.seq_len * cfg.num_envs)  # a window in every stream
     pstate = agent.initial_policy_state(cfg.num_envs)
