@@ -176,14 +176,25 @@ def test_tiny_run_writes_its_logs(trained):
 
 
 @CATCH_RUNS
-def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplog):
+def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplog,
+                                                        monkeypatch):
     """The tiny run resumed from its checkpoint at 52 to 78: its final evaluation (at 52) stays,
-    the metrics go on without a repeated update, and the resumed envs start other episodes than
-    the run's first ones (same seed, same steps otherwise)."""
+    the metrics go on without a repeated update, and the resumed envs, those of training and
+    of evaluation, start other episodes than the run's first ones (same seed, same steps
+    otherwise)."""
     logdir = tmp_path / "run"
     shutil.copytree(trained, logdir)
+    seeds = []
+
+    def recording_make_env(name, num_envs, seed, *args, **kwargs):
+        seeds.append(seed)
+        return make_env(name, num_envs, seed, *args, **kwargs)
+
+    monkeypatch.setattr(train, "make_env", recording_make_env)
     with caplog.at_level(logging.WARNING):
         train.train(train.parse_config(tiny_args(steps=78, checkpoint_every=26, logdir=logdir)))
+    fresh = json.loads((logdir / "config.json").read_text())["seed"]
+    assert len(seeds) == 2 and not {fresh, fresh + 1_000_003} & set(seeds)
     assert not caplog.records  # orbax's notes on a read-only manager are hidden
     assert [row["updates"] for row in read_jsonl(logdir / "metrics.jsonl")] == list(range(1, 48))
     assert [(row["step"], row["final"]) for row in read_jsonl(logdir / "scores.jsonl")] == [

@@ -153,8 +153,8 @@ class MetricBuffer:
 
 
 def env_seed(seed: int, resume_step: int | None) -> int:
-    """The training envs' seed: the run's, or on resume one drawn from it and the step resumed
-    at, so that a resumed run plays new episodes and not the first ones of the seed again."""
+    """An env's seed: `seed` itself, or on resume one drawn from it and the step resumed at, so
+    that a resumed run plays new episodes and not the first ones of the seed again."""
     if resume_step is None:
         return seed
     return int(np.random.SeedSequence([seed, resume_step]).generate_state(1)[0])
@@ -200,7 +200,8 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     except RunMismatch as e:
         raise UsageError(f"{logdir} belongs to a different run: {e}") from None
 
-    eval_env = envs.enter_context(make_env(cfg.env, cfg.eval_envs, cfg.seed + 1_000_003,
+    eval_env = envs.enter_context(make_env(cfg.env, cfg.eval_envs,
+                                           env_seed(cfg.seed + 1_000_003, resume_step),
                                            cfg.env_workers))
     spec = env.action_spec
     agent = make_agent(cfg.agent, spec)
