@@ -22,7 +22,6 @@ from twister_jax.checkpoint import (
     CheckpointMismatch,
     RunMismatch,
     check_run_config,
-    config_fingerprint,
     numpy_rng_state,
     set_numpy_rng_state,
 )
@@ -254,6 +253,22 @@ def test_replay_that_does_not_match_its_record_is_reported(tmp_path):
             ckpt.restore_replay(make_replay(0), strict=True)
 
 
+@pytest.mark.parametrize("content", [b"", b"PK\x03\x04 cut short"], ids=["empty", "truncated"])
+def test_unreadable_replay_is_reported_and_not_loaded(tmp_path, content):
+    """A replay file that a power cut left empty or cut short (files are not fsynced): the
+    resume warns and refills (False, the buffer left empty), or raises when strict."""
+    with Checkpointer(tmp_path) as ckpt:
+        ckpt.save(1, make_state(), {}, replay=make_replay(rows=6))
+    (tmp_path / "replay-1.npz").write_bytes(content)
+    fresh = make_replay(0)
+    with Checkpointer(tmp_path) as ckpt:
+        with pytest.warns(UserWarning, match="replay-1.npz cannot be read"):
+            assert not ckpt.restore_replay(fresh)
+        with pytest.raises(CheckpointMismatch, match="cannot be read"):
+            ckpt.restore_replay(fresh, strict=True)
+    assert len(fresh) == 0
+
+
 def test_replay_files_kept_and_deleted(tmp_path):
     """Only the newest checkpoint's replay stays; a save without one leaves none; a killed write's
     temporary file is deleted by the next writer, not by a reader; no checkpoint, no replay."""
@@ -302,18 +317,20 @@ def test_check_run_config(tmp_path):
     assert check_run_config(tmp_path, longer)  # 'steps' may differ, at any depth
     assert json.loads((tmp_path / "config.json").read_text())["steps"] == 200
     wider = {**longer, "agent": {"width": 128, "channels": (8, 16)}}
-    with pytest.raises(RunMismatch, match=r"'agent\.width' is 64 there and 128 now") as info:
+    with pytest.raises(RunMismatch, match=r"--agent\.width is 64 there and 128 now") as info:
         check_run_config(tmp_path, wider)
     assert isinstance(info.value, ValueError)
     assert json.loads((tmp_path / "config.json").read_text())["agent"]["width"] == 64
-    with pytest.raises(RunMismatch, match=r"'extra' is '<absent>' there and 1 now"):
+    with pytest.raises(RunMismatch, match=r"--extra is '<absent>' there and 1 now"):
         check_run_config(tmp_path, {**longer, "extra": 1})
+    with pytest.raises(RunMismatch, match=r"--seed is 0 there and 1 now; --agent\.width is 64 "
+                                          r"there and 128 now \(only --steps may change"):
+        check_run_config(tmp_path, {**wider, "seed": 1})
     assert check_run_config(tmp_path, wider, keys_that_may_differ=("steps", "agent"))
 
 
-def test_config_fingerprint_is_stable():
-    a = {"x": 1, "y": {"b": (1, 2), "a": "s"}}
-    b = {"y": {"a": "s", "b": [1, 2]}, "x": 1}
-    assert config_fingerprint(a) == config_fingerprint(b)
-    assert len(config_fingerprint(a)) == 16
-    assert config_fingerprint(a) != config_fingerprint({**a, "x": 2})
+def test_run_config_that_is_not_json_is_a_mismatch(tmp_path):
+    (tmp_path / "config.json").write_text('{"steps": 1')  # cut short
+    with pytest.raises(RunMismatch, match="config.json is not valid JSON"):
+        check_run_config(tmp_path, {"steps": 1})
+    assert (tmp_path / "config.json").read_text() == '{"steps": 1'

@@ -24,19 +24,18 @@ while a save runs). A writing `Checkpointer` also deletes the temporary files of
 that a killed process left. Files are not fsynced: a kill of the process is covered, a power cut
 may not be.
 
-`config_fingerprint` and `check_run_config` guard a log directory against being resumed with a
-different configuration.
+`check_run_config` guards a log directory against being resumed with a different configuration.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import os
 import tempfile
 import warnings
+import zipfile
 from collections.abc import Iterable
 from typing import Any
 
@@ -164,10 +163,12 @@ class Checkpointer:
 
     def restore_replay(self, replay, strict: bool = False) -> bool:
         """Loads the replay saved with the checkpoint last restored or saved here (else the
-        latest on disk) into `replay`; False when that checkpoint saved none or its file is gone.
+        latest on disk) into `replay`; False when that checkpoint saved none or its file is gone
+        or unreadable (a truncated write; the buffer is then left empty).
 
         Compares the file with the row count and head the checkpoint recorded; on a mismatch it
-        warns, or raises CheckpointMismatch when `strict`, naming both row counts.
+        warns, or raises CheckpointMismatch when `strict`, naming both row counts. An
+        unreadable file warns, or raises CheckpointMismatch when `strict`.
         """
         if self._last is not None:
             step, record = self._last
@@ -181,7 +182,14 @@ class Checkpointer:
         path = os.path.join(self.directory, expected.pop("file", LEGACY_REPLAY_FILE))
         if not os.path.exists(path):
             return False
-        found = _replay_info(path)
+        try:
+            found = _replay_info(path)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+            msg = f"{path} cannot be read ({type(e).__name__}: {e})"
+            if strict:
+                raise CheckpointMismatch(msg) from e
+            warnings.warn(msg, stacklevel=2)
+            return False
         if expected != found:
             msg = (f"{path} holds {found['rows']} rows (head {found['head']}) but checkpoint "
                    f"{step} recorded {expected['rows']} rows (head {expected['head']}); the "
@@ -332,12 +340,6 @@ def _canonical(obj: Any) -> Any:
     return json.loads(json.dumps(obj))
 
 
-def config_fingerprint(config_dict: dict) -> str:
-    """A stable 16-hex-digit hash of a JSON-able dict (key order and tuple/list do not matter)."""
-    text = json.dumps(_canonical(config_dict), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
 def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     """{'a': {'b': 1}} -> {'a.b': 1}; empty dicts stay leaves."""
     out = {}
@@ -358,6 +360,11 @@ def _may_differ(key: str, allowed: Iterable[str]) -> bool:
 _ABSENT = "<absent>"
 
 
+def _flag(key: str) -> str:
+    """A config key's command-line flag: 'agent.optim.wm_lr' -> '--agent.optim.wm-lr'."""
+    return "--" + key.replace("_", "-")
+
+
 def check_run_config(logdir: str | os.PathLike, config_dict: dict,
                      keys_that_may_differ: Iterable[str] = ("steps",), write: bool = True
                      ) -> bool:
@@ -366,8 +373,9 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
 
     Keys compare by dotted path ('agent.optim.wm_lr'); an entry of `keys_that_may_differ`
     matches the full path, everything below it, or the last name of a path. Returns True when a
-    config.json was there (a resumed run). Raises RunMismatch naming the first other key that
-    differs, with both values, and then leaves the file as it was.
+    config.json was there (a resumed run). Raises RunMismatch naming every other key that
+    differs, as its command-line flag with both values (or a config.json that is not JSON), and
+    then leaves the file as it was.
     """
     logdir = os.fspath(logdir)
     keys_that_may_differ = tuple(keys_that_may_differ)
@@ -376,16 +384,19 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
     existed = os.path.exists(path)
     if existed:
         with open(path) as f:
-            old = json.load(f)
+            try:
+                old = json.load(f)
+            except json.JSONDecodeError as e:
+                raise RunMismatch(f"{path} is not valid JSON ({e})") from None
         a, b = _flatten(old), _flatten(new)
-        for key in list(b) + [k for k in a if k not in b]:
-            if _may_differ(key, keys_that_may_differ):
-                continue
-            before, now = a.get(key, _ABSENT), b.get(key, _ABSENT)
-            if before != now:
-                raise RunMismatch(
-                    f"{path} was written by a different run: '{key}' is {before!r} there and "
-                    f"{now!r} now (allowed to differ: {', '.join(keys_that_may_differ)})")
+        differ = [f"{_flag(key)} is {a.get(key, _ABSENT)!r} there and {b.get(key, _ABSENT)!r} now"
+                  for key in list(b) + [k for k in a if k not in b]
+                  if not _may_differ(key, keys_that_may_differ)
+                  and a.get(key, _ABSENT) != b.get(key, _ABSENT)]
+        if differ:
+            allowed = ", ".join(_flag(k) for k in keys_that_may_differ)
+            raise RunMismatch(f"{path} records other settings: {'; '.join(differ)} (only "
+                              f"{allowed} may change on resume)")
     if write:
         write_run_config(logdir, config_dict)
     return existed

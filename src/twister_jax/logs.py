@@ -11,7 +11,8 @@ non-finite values as null, opened for appending so a resumed run goes on in the 
 `tb/` (TensorBoard events, tensorboardX), `videos/<name>_<step>.gif` and
 `images/<name>_<step>.png`. A resumed run's Logger gets `purge_step` one past the checkpoint's
 step, so that the rows and TensorBoard events that the stopped run wrote after its checkpoint are
-dropped instead of appearing twice (train passes 0 when the run's logdir holds no checkpoint).
+dropped instead of appearing twice (train passes 0 when the logdir holds the same run's
+config.json but no checkpoint: a run stopped before its first checkpoint, which starts over).
 """
 
 from __future__ import annotations
