@@ -359,9 +359,11 @@ BAD_INPUTS = {
     "bad flag value": ({"steps": "abc"}, ["--steps", "abc"]),
     "unknown flag": ({"no-such-flag": 1}, ["--no-such-flag"]),
     "other config": ({"agent.model.width": 96}, ["different run", "--agent.model.width is 64",
-                                                 "96 now"]),
+                                                 "96 now", "another --logdir"]),
     "other seed": ({"seed": 1}, ["different run", "--seed is 0"]),
     "other env": ({"env": "atari:pong"}, ["different run", "--env is 'builtin:catch'"]),
+    "negative seed": ({"seed": -1}, ["--seed must be at least 0, got -1"]),
+    "fewer steps than done": ({"steps": 30}, ["--steps 30 is below", "checkpoint", "(52)"]),
     "no checkpoint interval": ({"checkpoint-every": 0}, ["--checkpoint-every must be at least 1"]),
     "no log interval": ({"log-every": 0}, ["--log-every must be at least 1, got 0"]),
     "negative train ratio": ({"updates-per-step": -1}, ["--updates-per-step", "got -1"]),
@@ -392,6 +394,33 @@ def test_bad_input_is_refused_untouched(tmp_path, trained, capsys, overrides, ex
     for text in expected:
         assert text in line
     assert snapshot(logdir) == before
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--env"], "argument --env: expected one argument"),
+    (["--preset"], "argument --preset: expected one argument"),
+    (["--pre", "nope"], "--pre"),  # not taken for --preset
+], ids=["--env", "--preset", "abbreviation"])
+def test_env_and_preset_flags_are_checked_like_the_others(args, expected):
+    with pytest.raises(train.UsageError) as info:
+        train.parse_config(args)
+    assert expected in str(info.value) and "unknown preset" not in str(info.value)
+
+
+@CATCH_RUNS
+def test_a_finished_run_rerun_keeps_its_final_evaluation(tmp_path, trained, capsys):
+    """The same command again: no training, no new evaluation, no file touched; its entry is
+    the final evaluation of final.json."""
+    logdir = tmp_path / "run"
+    shutil.copytree(trained, logdir)
+    before = snapshot(logdir)
+    capsys.readouterr()
+    entry = train.train(train.parse_config(tiny_args(steps=TINY_STEPS, checkpoint_every=26,
+                                                     logdir=logdir)))
+    assert "has finished its 52 steps" in capsys.readouterr().err
+    final = json.loads((logdir / "final.json").read_text())
+    assert entry == {k: v for k, v in final.items() if k not in train.FINAL_RUN_KEYS}
+    assert "return_mean" in entry and snapshot(logdir) == before
 
 
 @pytest.mark.parametrize("args, expected", [

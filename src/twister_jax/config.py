@@ -234,10 +234,6 @@ class TrainConfig:
     agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
     """The learning agent."""
 
-    @property
-    def family(self) -> str:
-        return self.env.split(":", 1)[0]
-
 
 def gpu_agent() -> AgentConfig:
     """The paper's agent with bfloat16 compute (float32 parameters, losses and optimiser states):

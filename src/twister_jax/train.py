@@ -175,12 +175,14 @@ def use_compile_cache(path: str) -> None:
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
-    """Run (or resume) training; returns the final evaluation's score entry."""
-    with contextlib.ExitStack() as envs:  # closes the envs (stops their workers) on any exit
-        return _train(cfg, envs)
+    """Run (or resume) training; returns the final evaluation's score entry (that of final.json
+    for a run that has finished its steps)."""
+    # The stack closes the envs (stopping their workers) and the checkpointer on any exit.
+    with contextlib.ExitStack() as stack:
+        return _train(cfg, stack)
 
 
-def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
+def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
     use_compile_cache(cfg.compile_cache)
     logdir = cfg.logdir or os.path.join("logs", f"{cfg.env.replace(':', '-')}-{cfg.preset}"
                                                 f"-seed{cfg.seed}")
@@ -188,7 +190,7 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     ckpt_dir = os.path.join(logdir, "checkpoints")
     resume_step = latest_step(ckpt_dir)
     try:
-        env = envs.enter_context(make_env(cfg.env, cfg.num_envs, env_seed(cfg.seed, resume_step),
+        env = stack.enter_context(make_env(cfg.env, cfg.num_envs, env_seed(cfg.seed, resume_step),
                                           cfg.env_workers if cfg.num_envs > 1 else 0))
     except ValueError as e:
         raise UsageError(str(e)) from None
@@ -198,9 +200,18 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
         same_run = check_run_config(logdir, run_config, write=False,
                                     keys_that_may_differ=KEYS_THAT_MAY_DIFFER_ON_RESUME)
     except RunMismatch as e:
-        raise UsageError(f"{logdir} belongs to a different run: {e}") from None
+        raise UsageError(f"{logdir} belongs to a different run: {e}; pass that run's flags, or "
+                         f"another --logdir") from None
+    if resume_step is not None and resume_step > cfg.steps:
+        raise UsageError(f"--steps {cfg.steps} is below the step of the checkpoint in {logdir} "
+                         f"({resume_step}): the run is past it")
+    finished = read_final(logdir)
+    if resume_step == cfg.steps and finished and finished["agent_steps"] == cfg.steps:
+        print(f"{logdir} has finished its {cfg.steps} steps: its final evaluation is in "
+              f"final.json (raise --steps to train on)", file=sys.stderr)
+        return {k: v for k, v in finished.items() if k not in FINAL_RUN_KEYS}
 
-    eval_env = envs.enter_context(make_env(cfg.env, cfg.eval_envs,
+    eval_env = stack.enter_context(make_env(cfg.env, cfg.eval_envs,
                                            env_seed(cfg.seed + 1_000_003, resume_step),
                                            cfg.env_workers))
     spec = env.action_spec
@@ -211,7 +222,7 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     replay = Replay(cfg.replay_capacity, cfg.num_envs, env.obs_shape, spec.dim,
                     cfg.agent.seq_len, cfg.seed)
     host_rng = np.random.default_rng(cfg.seed)
-    ckpt = Checkpointer(ckpt_dir)
+    ckpt = stack.enter_context(Checkpointer(ckpt_dir))
     counters = {"agent_steps": 0, "updates": 0, "episodes": 0, "update_credit": 0.0}
     if resume_step is not None:
         try:
@@ -331,15 +342,28 @@ def _train(cfg: TrainConfig, envs: contextlib.ExitStack) -> dict[str, Any]:
     finally:
         bar.close()
         logger.close()
-    with open(os.path.join(logdir, "final.json"), "w") as f:
+    with open(os.path.join(logdir, FINAL_FILE), "w") as f:
         json.dump({"env": cfg.env, "seed": cfg.seed, "agent_steps": counters["agent_steps"],
                    "updates": counters["updates"], **final}, f, indent=2)
     return final
 
 
+FINAL_FILE = "final.json"
+FINAL_RUN_KEYS = ("env", "seed", "agent_steps", "updates")  # final.json's, besides the entry's
+
+
+def read_final(logdir: str) -> dict | None:
+    """`<logdir>/final.json`, the run's final evaluation, or None if missing or unreadable."""
+    try:
+        with open(os.path.join(logdir, FINAL_FILE)) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
 # The smallest value of each count of a run: below it a run would divide by zero, or train or
 # evaluate on nothing.
-MINIMUM = {"steps": 1, "num_envs": 1, "prefill": 0, "eval_every": 0,
+MINIMUM = {"seed": 0, "steps": 1, "num_envs": 1, "prefill": 0, "eval_every": 0,
            "eval_episodes": 1, "final_eval_episodes": 1, "eval_envs": 1, "env_workers": 0,
            "checkpoint_every": 1, "log_every": 1}
 
@@ -370,7 +394,7 @@ def check_counts(cfg: TrainConfig) -> None:
 
 def parse_config(argv: list[str]) -> TrainConfig:
     """Preset from --preset or the env family, then every other flag overrides a field."""
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = PreParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--env", default=TrainConfig.env)
     pre.add_argument("--preset", default=None)
     known, _ = pre.parse_known_args(argv)
@@ -385,6 +409,13 @@ def parse_config(argv: list[str]) -> TrainConfig:
                          f"{', '.join(configs.PRESETS)}")
     default = configs.PRESETS[preset](known.env)
     return cli(TrainConfig, default, argv, __doc__)
+
+
+class PreParser(argparse.ArgumentParser):
+    """The parser of --env and --preset, whose errors are UsageErrors like the others'."""
+
+    def error(self, message: str):
+        raise UsageError(f"{message} (see --help)")
 
 
 BOX = "\u2502\u256d\u256e\u2570\u256f\u2500 "
