@@ -492,7 +492,7 @@ def test_same_seed_same_first_20_updates(tmp_path, trained):
     def first_updates(logdir: Path) -> list[dict]:
         rows = [row for row in read_jsonl(logdir / "metrics.jsonl") if row["updates"] <= 20]
         for row in rows:
-            del row["agent_steps_per_s"]  # wall clock
+            del row["agent_steps_per_s"], row["elapsed_s"]  # wall clock
         return rows
 
     a, b = first_updates(trained), first_updates(other)

@@ -264,9 +264,11 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
         fetched = metrics_buf.fetch()
         if fetched:
             update, values = fetched
-            fps = (counters["agent_steps"] - start_steps) / max(time.time() - start_time, 1e-6)
+            elapsed = max(time.time() - start_time, 1e-6)  # since this process began its loop
+            fps = (counters["agent_steps"] - start_steps) / elapsed
             logger.scalars(counters["agent_steps"] if step is None else step,
-                           {**values, "updates": update, "agent_steps_per_s": fps})
+                           {**values, "updates": update, "agent_steps_per_s": fps,
+                            "elapsed_s": elapsed})
             bar.set_postfix(loss=f"{values['wm/loss']:.1f}", refresh=False)
 
     def run_eval(final: bool):
