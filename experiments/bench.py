@@ -92,7 +92,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="paper: the GPU presets' agent (config.gpu_agent) with Pong's 6 actions, "
                         "in --dtype; debug: debug_agent()")
     p.add_argument("--out", default=None,
-                   help="JSON path (default experiments/results/bench-<device>-<date>.json)")
+                   help="JSON path (default experiments/results/bench-<device>-<date>.json, "
+                        "with -debug before .json for the debug preset)")
     p.add_argument("--steps", type=int, default=None,
                    help="timed train, world-model and actor-critic steps (default 100)")
     p.add_argument("--warmup", type=int, default=None,
@@ -125,6 +126,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             setattr(args, name, value)
     if args.quick and not any(s in ("dmc", "dmc:walker_run") for s in args.skip_env):
         args.skip_env = [*args.skip_env, "dmc"]
+    for name in ("steps", "policy_steps", "env_steps", "e2e_steps"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     args.warmup = max(1, args.warmup)
     return args
 
@@ -461,9 +465,8 @@ def bench_training(agent_cfg: AgentConfig, args) -> dict[str, Any]:
         if len(rows) < 2:
             raise RuntimeError(f"{len(rows)} metric rows: too few updates to time; raise "
                                f"--e2e-steps")
-        elapsed = [r.get("elapsed_s") or r["step"] / r["agent_steps_per_s"] for r in rows]
         info["timed_agent_steps"] = rows[-1]["step"] - rows[0]["step"]
-        info["timed_s"] = elapsed[-1] - elapsed[0]
+        info["timed_s"] = rows[-1]["elapsed_s"] - rows[0]["elapsed_s"]
         info["agent_steps_per_s"] = info["timed_agent_steps"] / info["timed_s"]
     except Exception as e:
         info["error"] = f"{type(e).__name__}: {e}"

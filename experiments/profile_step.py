@@ -81,7 +81,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--part", choices=tuple(PART_MODULES), default="train",
                    help="train: Agent.train_step; wm: its world-model update; ac: imagination "
                         "and the actor-critic update from a synthetic posterior")
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default=None,
+                   help="ModelConfig.compute_dtype (default: the preset's, paper: bfloat16 as "
+                        "the GPU presets train)")
     p.add_argument("--unroll", type=int, default=None,
                    help="ActorCriticConfig.unroll: imagination steps per scan iteration "
                         "(default: the preset's; paper: the whole horizon, as in training)")
@@ -432,7 +434,7 @@ def main(argv: list[str] | None = None) -> int:
         "jax_version": jax.__version__,
         "preset": args.preset,
         "part": args.part,
-        "dtype": args.dtype,
+        "dtype": agent_cfg.model.compute_dtype,
         "unroll": agent_cfg.ac.unroll,
         "B": agent_cfg.batch_size,
         "T": agent_cfg.seq_len,

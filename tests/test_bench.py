@@ -84,3 +84,10 @@ def test_projection_of_a_100k_run_by_hand():
     assert single["eval_min"] == pytest.approx(16 * 4000 * (0.004 + 16 * 0.001) / 60)
     assert single["compile_min"] == 0.0 and bench.project_100k(None, {"1": 2.0, "16": 4.0},
                                                                1000.0)["total_min"] is None
+
+
+@pytest.mark.parametrize("flag", ["--steps", "--policy-steps", "--env-steps", "--e2e-steps"])
+def test_counts_below_one_are_refused_before_any_compile(flag, capsys):
+    with pytest.raises(SystemExit) as info:
+        bench.parse_args([flag, "0"])
+    assert info.value.code == 2 and f"{flag} must be at least 1, got 0" in capsys.readouterr().err
