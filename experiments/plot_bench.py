@@ -8,8 +8,8 @@ world-model and actor-critic parts, the two forward passes and one env's policy 
 labelled by its dtype. For `profile_step.py` files (as `ab_profile.py` writes them, one per
 variant): the untimed and traced step, the device's busy and idle time and the kernel time by
 kind, each bar labelled by its file name (the variant). All files must be of one kind. The title
-names the device(s) of the files. Needs matplotlib (any recent version, Agg backend), imported in
-`main` so that nothing else in the repository depends on it.
+names the device(s) of the files. Needs matplotlib (the `plot` extra: `pip install -e '.[plot]'`;
+Agg backend), imported in `main` so that nothing else in the repository depends on it.
 """
 
 from __future__ import annotations
