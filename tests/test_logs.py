@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import glob
 import os
+import struct
 
 import imageio.v3 as iio
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tensorboardX.proto import event_pb2
 
 from twister_jax.logs import SEPARATOR_RGB, Logger, open_loop_grid, read_jsonl
 
@@ -66,14 +68,41 @@ def test_video_is_a_readable_gif(tmp_path):
     assert read.shape[:3] == (6, 128, 128)  # upscaled twice, nearest
 
 
+def read_events(logdir) -> list[event_pb2.Event]:
+    """The events of `<logdir>/tb`'s one event file, parsed from its TFRecord framing: length
+    (uint64), its CRC, the serialised Event, its CRC."""
+    (path,) = glob.glob(str(logdir / "tb" / "events.out.tfevents.*"))
+    data, i, events = open(path, "rb").read(), 0, []
+    while i < len(data):
+        (length,) = struct.unpack("<Q", data[i:i + 8])
+        events.append(event_pb2.Event.FromString(data[i + 12:i + 12 + length]))
+        i += 12 + length + 4
+    return events
+
+
 def test_tensorboard_and_image(tmp_path):
     image = np.random.default_rng(0).integers(0, 256, (20, 30, 3), dtype=np.uint8)
     with Logger(tmp_path) as log:
         log.scalars(1, {"loss": 0.5, "grad_norm/wm": 1.0})
+        log.scalars(2, {"return": -1.0}, stream="scores")
         path = log.image("open_loop", image, step=1)
     np.testing.assert_array_equal(iio.imread(path), image)
-    events = glob.glob(str(tmp_path / "tb" / "events.out.tfevents.*"))
-    assert len(events) == 1 and os.path.getsize(events[0]) > 0
+    values = [(e.step, v) for e in read_events(tmp_path) for v in e.summary.value]
+    assert [(step, v.tag, v.simple_value) for step, v in values if not v.HasField("image")] == [
+        (1, "metrics/loss", 0.5), (1, "grad_norm/wm", 1.0), (2, "scores/return", -1.0)]
+    images = [(step, v.tag, v.image) for step, v in values if v.HasField("image")]
+    assert [(step, tag, im.height, im.width) for step, tag, im in images] == [
+        (1, "images/open_loop", 20, 30)]
+    np.testing.assert_array_equal(iio.imread(images[0][2].encoded_image_string), image)
+
+
+def test_tensorboard_events_after_the_purge_step_are_dropped(tmp_path):
+    """A resumed run's writer marks its restart: TensorBoard drops the events of the stopped
+    run from `purge_step` on, as the jsonl files lose those rows."""
+    with Logger(tmp_path, purge_step=3) as log:
+        log.scalars(3, {"a": 1.0})
+    (restart,) = [e for e in read_events(tmp_path) if e.HasField("session_log")]
+    assert restart.session_log.status == event_pb2.SessionLog.START and restart.step == 3
 
 
 def test_open_loop_grid_layout():
