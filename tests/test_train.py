@@ -363,6 +363,9 @@ BAD_INPUTS = {
     "other seed": ({"seed": 1}, ["different run", "--seed is 0"]),
     "other env": ({"env": "atari:pong"}, ["different run", "--env is 'builtin:catch'"]),
     "negative seed": ({"seed": -1}, ["--seed must be at least 0, got -1"]),
+    "no batch": ({"agent.batch-size": 0}, ["--agent.batch-size must be at least 1, got 0"]),
+    "windows shorter than AC-CPC": ({"agent.seq-len": 5}, ["--agent.seq-len 5 is below "
+                                                           "--agent.model.cpc-steps 6"]),
     "fewer steps than done": ({"steps": 30}, ["--steps 30 is below", "checkpoint", "(52)"]),
     "no checkpoint interval": ({"checkpoint-every": 0}, ["--checkpoint-every must be at least 1"]),
     "no log interval": ({"log-every": 0}, ["--log-every must be at least 1, got 0"]),

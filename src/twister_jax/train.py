@@ -371,12 +371,23 @@ MINIMUM = {"seed": 0, "steps": 1, "num_envs": 1, "prefill": 0, "eval_every": 0,
 
 
 def check_counts(cfg: TrainConfig) -> None:
-    """Raises UsageError, naming the flag, for a count below its minimum, a negative or infinite
-    ratio, or a replay that cannot hold one training window per env or the prefill."""
-    for name, low in MINIMUM.items():
-        value = getattr(cfg, name)
+    """Raises UsageError, naming the flag, for a count below its minimum (the agent's included),
+    a negative or infinite ratio, or a replay that cannot hold one training window per env or
+    the prefill."""
+    agent = cfg.agent
+    counts = {**{name: (getattr(cfg, name), low) for name, low in MINIMUM.items()},
+              "agent.batch_size": (agent.batch_size, 1),
+              "agent.model.cpc_steps": (agent.model.cpc_steps, 1),
+              "agent.ac.horizon": (agent.ac.horizon, 1)}
+    for name, (value, low) in counts.items():
         if value < low:
             raise UsageError(f"--{name.replace('_', '-')} must be at least {low}, got {value}")
+    if agent.loss.cpc_scale > 0 and agent.seq_len < agent.model.cpc_steps:
+        raise UsageError(f"--agent.seq-len {agent.seq_len} is below --agent.model.cpc-steps "
+                         f"{agent.model.cpc_steps}: AC-CPC's step k needs t + k inside the "
+                         f"window")
+    if agent.seq_len < 1:
+        raise UsageError(f"--agent.seq-len must be at least 1, got {agent.seq_len}")
     if not 0 <= cfg.updates_per_step < math.inf:  # NaN included
         raise UsageError(f"--updates-per-step must be finite and at least 0, got "
                          f"{cfg.updates_per_step}")
