@@ -191,7 +191,7 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
     resume_step = latest_step(ckpt_dir)
     try:
         env = stack.enter_context(make_env(cfg.env, cfg.num_envs, env_seed(cfg.seed, resume_step),
-                                          cfg.env_workers if cfg.num_envs > 1 else 0))
+                                           cfg.env_workers if cfg.num_envs > 1 else 0))
     except ValueError as e:
         raise UsageError(str(e)) from None
     os.makedirs(logdir, exist_ok=True)
@@ -205,8 +205,8 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
     if resume_step is not None and resume_step > cfg.steps:
         raise UsageError(f"--steps {cfg.steps} is below the step of the checkpoint in {logdir} "
                          f"({resume_step}): the run is past it")
-    finished = read_final(logdir)
-    if resume_step == cfg.steps and finished and finished["agent_steps"] == cfg.steps:
+    finished = read_final(logdir) if resume_step == cfg.steps else None
+    if finished and finished.get("agent_steps") == cfg.steps:
         print(f"{logdir} has finished its {cfg.steps} steps: its final evaluation is in "
               f"final.json (raise --steps to train on)", file=sys.stderr)
         return {k: v for k, v in finished.items() if k not in FINAL_RUN_KEYS}
@@ -376,7 +376,7 @@ def check_counts(cfg: TrainConfig) -> None:
     the prefill."""
     agent = cfg.agent
     counts = {**{name: (getattr(cfg, name), low) for name, low in MINIMUM.items()},
-              "agent.batch_size": (agent.batch_size, 1),
+              "agent.batch_size": (agent.batch_size, 1), "agent.seq_len": (agent.seq_len, 1),
               "agent.model.cpc_steps": (agent.model.cpc_steps, 1),
               "agent.ac.horizon": (agent.ac.horizon, 1)}
     for name, (value, low) in counts.items():
@@ -386,8 +386,6 @@ def check_counts(cfg: TrainConfig) -> None:
         raise UsageError(f"--agent.seq-len {agent.seq_len} is below --agent.model.cpc-steps "
                          f"{agent.model.cpc_steps}: AC-CPC's step k needs t + k inside the "
                          f"window")
-    if agent.seq_len < 1:
-        raise UsageError(f"--agent.seq-len must be at least 1, got {agent.seq_len}")
     if not 0 <= cfg.updates_per_step < math.inf:  # NaN included
         raise UsageError(f"--updates-per-step must be finite and at least 0, got "
                          f"{cfg.updates_per_step}")
