@@ -253,13 +253,21 @@ def test_replay_that_does_not_match_its_record_is_reported(tmp_path):
             ckpt.restore_replay(make_replay(0), strict=True)
 
 
-@pytest.mark.parametrize("content", [b"", b"PK\x03\x04 cut short"], ids=["empty", "truncated"])
-def test_unreadable_replay_is_reported_and_not_loaded(tmp_path, content):
-    """A replay file that a power cut left empty or cut short (files are not fsynced): the
-    resume warns and refills (False, the buffer left empty), or raises when strict."""
+def flip_a_byte_of_obs(data: bytes) -> bytes:
+    """The file with one byte of its `obs` member's data changed (its CRC then fails)."""
+    at = data.index(b"obs.npy") + 200
+    return data[:at] + bytes([data[at] ^ 0xFF]) + data[at + 1:]
+
+
+@pytest.mark.parametrize("damage", [lambda d: b"", lambda d: d[:100], flip_a_byte_of_obs],
+                         ids=["empty", "truncated", "bad CRC"])
+def test_unreadable_replay_is_reported_and_not_loaded(tmp_path, damage):
+    """A replay file that a power cut left empty, cut short or corrupt (files are not fsynced):
+    the resume warns and refills (False, the buffer left empty), or raises when strict."""
     with Checkpointer(tmp_path) as ckpt:
         ckpt.save(1, make_state(), {}, replay=make_replay(rows=6))
-    (tmp_path / "replay-1.npz").write_bytes(content)
+    path = tmp_path / "replay-1.npz"
+    path.write_bytes(damage(path.read_bytes()))
     fresh = make_replay(0)
     with Checkpointer(tmp_path) as ckpt:
         with pytest.warns(UserWarning, match="replay-1.npz cannot be read"):
@@ -329,8 +337,12 @@ def test_check_run_config(tmp_path):
     assert check_run_config(tmp_path, wider, keys_that_may_differ=("steps", "agent"))
 
 
-def test_run_config_that_is_not_json_is_a_mismatch(tmp_path):
-    (tmp_path / "config.json").write_text('{"steps": 1')  # cut short
-    with pytest.raises(RunMismatch, match="config.json is not valid JSON"):
+@pytest.mark.parametrize("content, expected", [
+    (b'{"steps": 1', "is not valid JSON"), (b"\xff\xfe{}", "is not valid JSON"),
+    (b"[1]", "holds a JSON list, not an object"), (b"null", "holds a JSON NoneType")],
+    ids=["cut short", "not UTF-8", "a list", "null"])
+def test_run_config_that_is_not_a_json_object_is_a_mismatch(tmp_path, content, expected):
+    (tmp_path / "config.json").write_bytes(content)
+    with pytest.raises(RunMismatch, match=f"config.json {expected}.*remove it to resume"):
         check_run_config(tmp_path, {"steps": 1})
-    assert (tmp_path / "config.json").read_text() == '{"steps": 1'
+    assert (tmp_path / "config.json").read_bytes() == content

@@ -184,12 +184,8 @@ class Checkpointer:
             return False
         try:
             found = _replay_info(path)
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-            msg = f"{path} cannot be read ({type(e).__name__}: {e})"
-            if strict:
-                raise CheckpointMismatch(msg) from e
-            warnings.warn(msg, stacklevel=2)
-            return False
+        except _READ_ERRORS as e:
+            return _unreadable(path, e, strict)
         if expected != found:
             msg = (f"{path} holds {found['rows']} rows (head {found['head']}) but checkpoint "
                    f"{step} recorded {expected['rows']} rows (head {expected['head']}); the "
@@ -197,7 +193,10 @@ class Checkpointer:
             if strict:
                 raise CheckpointMismatch(msg)
             warnings.warn(msg, stacklevel=2)
-        replay.load(path)
+        try:
+            replay.load(path)  # sets the row count last: a load cut short leaves it empty
+        except _READ_ERRORS as e:
+            return _unreadable(path, e, strict)
         return True
 
     def close(self) -> None:
@@ -307,6 +306,20 @@ def _restore_target(target_state: Any) -> Any:
     return jax.tree_util.tree_map(abstract, target_state)
 
 
+# What reading a damaged .npz raises: cut short, a bad CRC, a member or its JSON missing.
+_READ_ERRORS = (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile)
+
+
+def _unreadable(path: str, error: Exception, strict: bool) -> bool:
+    """Reports a replay file that cannot be read: raises CheckpointMismatch when `strict`, else
+    warns and returns False (the replay is refilled)."""
+    msg = f"{path} cannot be read ({type(error).__name__}: {error})"
+    if strict:
+        raise CheckpointMismatch(msg) from error
+    warnings.warn(msg, stacklevel=3)
+    return False
+
+
 def _replay_info(path: str) -> dict:
     """Rows, row count per stream and write head recorded inside a replay file."""
     with np.load(path) as data:
@@ -374,8 +387,8 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
     Keys compare by dotted path ('agent.optim.wm_lr'); an entry of `keys_that_may_differ`
     matches the full path, everything below it, or the last name of a path. Returns True when a
     config.json was there (a resumed run). Raises RunMismatch naming every other key that
-    differs, as its command-line flag with both values (or a config.json that is not JSON), and
-    then leaves the file as it was.
+    differs, as its command-line flag with both values (or a config.json that is not a JSON
+    object), and then leaves the file as it was.
     """
     logdir = os.fspath(logdir)
     keys_that_may_differ = tuple(keys_that_may_differ)
@@ -383,11 +396,15 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
     new = _canonical(config_dict)
     existed = os.path.exists(path)
     if existed:
-        with open(path) as f:
-            try:
+        remove = "remove it to resume from the checkpoints with this run's flags"
+        try:
+            with open(path) as f:
                 old = json.load(f)
-            except json.JSONDecodeError as e:
-                raise RunMismatch(f"{path} is not valid JSON ({e})") from None
+        except ValueError as e:  # not JSON, or not UTF-8
+            raise RunMismatch(f"{path} is not valid JSON ({e}); {remove}") from None
+        if not isinstance(old, dict):
+            raise RunMismatch(f"{path} holds a JSON {type(old).__name__}, not an object; "
+                              f"{remove}")
         a, b = _flatten(old), _flatten(new)
         differ = [f"{_flag(key)} is {a.get(key, _ABSENT)!r} there and {b.get(key, _ABSENT)!r} now"
                   for key in list(b) + [k for k in a if k not in b]
@@ -395,8 +412,9 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
                   and a.get(key, _ABSENT) != b.get(key, _ABSENT)]
         if differ:
             allowed = ", ".join(_flag(k) for k in keys_that_may_differ)
-            raise RunMismatch(f"{path} records other settings: {'; '.join(differ)} (only "
-                              f"{allowed} may change on resume)")
+            raise RunMismatch(f"{path} records a different run: {'; '.join(differ)} (only "
+                              f"{allowed} may change on resume); pass that run's flags, or "
+                              f"another --logdir")
     if write:
         write_run_config(logdir, config_dict)
     return existed
