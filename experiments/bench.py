@@ -434,11 +434,8 @@ def bench_eval_env(args) -> dict[str, Any]:
 
 def bench_training(agent_cfg: AgentConfig, args) -> dict[str, Any]:
     """Agent steps per second of `train.train` on atari:pong between its first and last metric
-    rows (each row is written right after a device sync), so prefill and compilation are out.
-
-    The elapsed time of a row is its `elapsed_s` when train() logs one, else step divided by
-    the cumulative `agent_steps_per_s` (steps since the start of a fresh run over wall time).
-    """
+    rows (each row is written right after a device sync), so prefill and compilation are out:
+    the difference of their steps over that of their `elapsed_s`."""
     base = configs.atari100k() if args.preset == "paper" else configs.debug("atari:pong")
     prefill = base.prefill if args.e2e_prefill is None else args.e2e_prefill
     if args.quick and args.e2e_prefill is None:

@@ -96,9 +96,9 @@ def test_tensorboard_and_image(tmp_path):
     np.testing.assert_array_equal(iio.imread(images[0][2].encoded_image_string), image)
 
 
-def test_tensorboard_events_after_the_purge_step_are_dropped(tmp_path):
-    """A resumed run's writer marks its restart: TensorBoard drops the events of the stopped
-    run from `purge_step` on, as the jsonl files lose those rows."""
+def test_tensorboard_restart_is_marked_at_the_purge_step(tmp_path):
+    """A resumed run's writer marks its restart at `purge_step`, from which TensorBoard drops
+    the stopped run's events, as the jsonl files lose those rows."""
     with Logger(tmp_path, purge_step=3) as log:
         log.scalars(3, {"a": 1.0})
     (restart,) = [e for e in read_events(tmp_path) if e.HasField("session_log")]

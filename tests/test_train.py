@@ -196,7 +196,10 @@ def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplo
     fresh = json.loads((logdir / "config.json").read_text())["seed"]
     assert len(seeds) == 2 and not {fresh, fresh + 1_000_003} & set(seeds)
     assert not caplog.records  # orbax's notes on a read-only manager are hidden
-    assert [row["updates"] for row in read_jsonl(logdir / "metrics.jsonl")] == list(range(1, 48))
+    metrics = read_jsonl(logdir / "metrics.jsonl")
+    assert [row["updates"] for row in metrics] == list(range(1, 48))
+    elapsed = [row["elapsed_s"] for row in metrics]  # summed over both processes
+    assert elapsed == sorted(elapsed) and elapsed[0] > 0
     assert [(row["step"], row["final"]) for row in read_jsonl(logdir / "scores.jsonl")] == [
         (52, 1.0), (78, 1.0)]
     with np.load(logdir / "checkpoints" / "replay-78.npz") as data:
@@ -424,6 +427,24 @@ def test_a_finished_run_rerun_keeps_its_final_evaluation(tmp_path, trained, caps
     final = json.loads((logdir / "final.json").read_text())
     assert entry == {k: v for k, v in final.items() if k not in train.FINAL_RUN_KEYS}
     assert "return_mean" in entry and snapshot(logdir) == before
+
+    # A final evaluation cut short (no final.json): the rerun evaluates and writes it.
+    (logdir / "final.json").unlink()
+    train.train(train.parse_config(tiny_args(steps=TINY_STEPS, checkpoint_every=26,
+                                             logdir=logdir)))
+    assert json.loads((logdir / "final.json").read_text())["agent_steps"] == TINY_STEPS
+
+
+@CATCH_RUNS
+def test_a_finished_run_of_several_envs_is_known_as_finished(tmp_path, capsys):
+    """Two envs step two agent steps at once, so --steps 9 ends at 10: rerun, the run is
+    finished, not past its --steps. (No updates: the step count is all that is tested.)"""
+    args = tiny_args(steps=9, num_envs=2, updates_per_step=0, logdir=tmp_path / "run")
+    train.train(train.parse_config(args))
+    assert json.loads((tmp_path / "run" / "final.json").read_text())["agent_steps"] == 10
+    capsys.readouterr()
+    assert train.main(args) == 0
+    assert "has finished its 10 steps" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("args, expected", [

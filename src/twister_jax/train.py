@@ -200,14 +200,14 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
         same_run = check_run_config(logdir, run_config, write=False,
                                     keys_that_may_differ=KEYS_THAT_MAY_DIFFER_ON_RESUME)
     except RunMismatch as e:
-        raise UsageError(f"{logdir} belongs to a different run: {e}; pass that run's flags, or "
-                         f"another --logdir") from None
-    if resume_step is not None and resume_step > cfg.steps:
+        raise UsageError(f"cannot use {logdir}: {e}") from None
+    last_step = -(-cfg.steps // cfg.num_envs) * cfg.num_envs  # the loop steps num_envs at once
+    if resume_step is not None and resume_step > last_step:
         raise UsageError(f"--steps {cfg.steps} is below the step of the checkpoint in {logdir} "
                          f"({resume_step}): the run is past it")
-    finished = read_final(logdir) if resume_step == cfg.steps else None
-    if finished and finished.get("agent_steps") == cfg.steps:
-        print(f"{logdir} has finished its {cfg.steps} steps: its final evaluation is in "
+    finished = read_final(logdir) if resume_step == last_step else None
+    if finished and finished.get("agent_steps") == last_step:
+        print(f"{logdir} has finished its {last_step} steps: its final evaluation is in "
               f"final.json (raise --steps to train on)", file=sys.stderr)
         return {k: v for k, v in finished.items() if k not in FINAL_RUN_KEYS}
 
@@ -223,7 +223,8 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
                     cfg.agent.seq_len, cfg.seed)
     host_rng = np.random.default_rng(cfg.seed)
     ckpt = stack.enter_context(Checkpointer(ckpt_dir))
-    counters = {"agent_steps": 0, "updates": 0, "episodes": 0, "update_credit": 0.0}
+    counters = {"agent_steps": 0, "updates": 0, "episodes": 0, "update_credit": 0.0,
+                "elapsed_s": 0.0}  # the loop's wall time, summed over the run's processes
     if resume_step is not None:
         try:
             state, meta = ckpt.restore(state, step=resume_step)
@@ -232,7 +233,8 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
         counters.update(meta["counters"])
         set_numpy_rng_state(host_rng, meta["host_rng"])
         if cfg.save_replay and not ckpt.restore_replay(replay):
-            print(f"note: no replay saved in {logdir}; refilling from scratch", file=sys.stderr)
+            print(f"note: no usable replay saved in {logdir}; refilling from scratch",
+                  file=sys.stderr)
         print(f"resuming {logdir} at agent step {counters['agent_steps']}", file=sys.stderr)
     write_run_config(logdir, run_config)
 
@@ -254,9 +256,11 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
     last_eval = counters["agent_steps"] // cfg.eval_every if cfg.eval_every else 0
     last_ckpt = counters["agent_steps"] // cfg.checkpoint_every
     start_time, start_steps = time.time(), counters["agent_steps"]
+    start_elapsed = counters["elapsed_s"]
 
     def save_checkpoint():
         flush()
+        counters["elapsed_s"] = start_elapsed + time.time() - start_time
         meta = {"counters": counters, "host_rng": numpy_rng_state(host_rng)}
         ckpt.save(counters["agent_steps"], state, meta, replay if cfg.save_replay else None)
 
@@ -264,11 +268,11 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
         fetched = metrics_buf.fetch()
         if fetched:
             update, values = fetched
-            elapsed = max(time.time() - start_time, 1e-6)  # since this process began its loop
+            elapsed = max(time.time() - start_time, 1e-6)  # in this process
             fps = (counters["agent_steps"] - start_steps) / elapsed
             logger.scalars(counters["agent_steps"] if step is None else step,
                            {**values, "updates": update, "agent_steps_per_s": fps,
-                            "elapsed_s": elapsed})
+                            "elapsed_s": start_elapsed + elapsed})
             bar.set_postfix(loss=f"{values['wm/loss']:.1f}", refresh=False)
 
     def run_eval(final: bool):
