@@ -373,7 +373,7 @@ def _may_differ(key: str, allowed: Iterable[str]) -> bool:
 _ABSENT = "<absent>"
 
 
-def _flag(key: str) -> str:
+def flag_name(key: str) -> str:
     """A config key's command-line flag: 'agent.optim.wm_lr' -> '--agent.optim.wm-lr'."""
     return "--" + key.replace("_", "-")
 
@@ -406,12 +406,13 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
             raise RunMismatch(f"{path} holds a JSON {type(old).__name__}, not an object; "
                               f"{remove}")
         a, b = _flatten(old), _flatten(new)
-        differ = [f"{_flag(key)} is {a.get(key, _ABSENT)!r} there and {b.get(key, _ABSENT)!r} now"
-                  for key in list(b) + [k for k in a if k not in b]
-                  if not _may_differ(key, keys_that_may_differ)
-                  and a.get(key, _ABSENT) != b.get(key, _ABSENT)]
+        differ = []
+        for key in list(b) + [k for k in a if k not in b]:
+            before, now = a.get(key, _ABSENT), b.get(key, _ABSENT)
+            if before != now and not _may_differ(key, keys_that_may_differ):
+                differ.append(f"{flag_name(key)} is {before!r} there and {now!r} now")
         if differ:
-            allowed = ", ".join(_flag(k) for k in keys_that_may_differ)
+            allowed = ", ".join(flag_name(k) for k in keys_that_may_differ)
             raise RunMismatch(f"{path} records a different run: {'; '.join(differ)} (only "
                               f"{allowed} may change on resume); pass that run's flags, or "
                               f"another --logdir")

@@ -33,6 +33,7 @@ from twister_jax.checkpoint import (
     CheckpointMismatch,
     RunMismatch,
     check_run_config,
+    flag_name,
     latest_step,
     numpy_rng_state,
     set_numpy_rng_state,
@@ -258,9 +259,14 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
     start_time, start_steps = time.time(), counters["agent_steps"]
     start_elapsed = counters["elapsed_s"]
 
+    def elapsed() -> tuple[float, float]:
+        """This process's loop time (never 0) and the run's, earlier processes' included."""
+        now = max(time.time() - start_time, 1e-6)
+        return now, start_elapsed + now
+
     def save_checkpoint():
         flush()
-        counters["elapsed_s"] = start_elapsed + time.time() - start_time
+        counters["elapsed_s"] = elapsed()[1]
         meta = {"counters": counters, "host_rng": numpy_rng_state(host_rng)}
         ckpt.save(counters["agent_steps"], state, meta, replay if cfg.save_replay else None)
 
@@ -268,11 +274,11 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
         fetched = metrics_buf.fetch()
         if fetched:
             update, values = fetched
-            elapsed = max(time.time() - start_time, 1e-6)  # in this process
-            fps = (counters["agent_steps"] - start_steps) / elapsed
+            here, total = elapsed()
             logger.scalars(counters["agent_steps"] if step is None else step,
-                           {**values, "updates": update, "agent_steps_per_s": fps,
-                            "elapsed_s": start_elapsed + elapsed})
+                           {**values, "updates": update,
+                            "agent_steps_per_s": (counters["agent_steps"] - start_steps) / here,
+                            "elapsed_s": total})
             bar.set_postfix(loss=f"{values['wm/loss']:.1f}", refresh=False)
 
     def run_eval(final: bool):
@@ -385,7 +391,7 @@ def check_counts(cfg: TrainConfig) -> None:
               "agent.ac.horizon": (agent.ac.horizon, 1)}
     for name, (value, low) in counts.items():
         if value < low:
-            raise UsageError(f"--{name.replace('_', '-')} must be at least {low}, got {value}")
+            raise UsageError(f"{flag_name(name)} must be at least {low}, got {value}")
     if agent.loss.cpc_scale > 0 and agent.seq_len < agent.model.cpc_steps:
         raise UsageError(f"--agent.seq-len {agent.seq_len} is below --agent.model.cpc-steps "
                          f"{agent.model.cpc_steps}: AC-CPC's step k needs t + k inside the "
