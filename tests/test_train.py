@@ -194,7 +194,7 @@ def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplo
     with caplog.at_level(logging.WARNING):
         train.train(train.parse_config(tiny_args(steps=78, checkpoint_every=26, logdir=logdir)))
     fresh = json.loads((logdir / "config.json").read_text())["seed"]
-    assert len(seeds) == 2 and not {fresh, fresh + 1_000_003} & set(seeds)
+    assert len(seeds) == 2 and not {fresh, fresh + train.EVAL_SEED_OFFSET} & set(seeds)
     assert not caplog.records  # orbax's notes on a read-only manager are hidden
     metrics = read_jsonl(logdir / "metrics.jsonl")
     assert [row["updates"] for row in metrics] == list(range(1, 48))

@@ -53,6 +53,9 @@ LOSS_KEYS = ("wm/reconstruction", "wm/reward", "wm/continue", "wm/kl", "wm/cpc",
              "ac/actor_loss", "ac/critic_loss")
 
 
+# The evaluation envs' seed is the run's plus this (another stream than the training envs').
+EVAL_SEED_OFFSET = 1_000_003
+
 # Config fields a resumed run may change: the budget, and where and how fast it runs.
 KEYS_THAT_MAY_DIFFER_ON_RESUME = ("steps", "logdir", "compile_cache", "env_workers")
 
@@ -213,7 +216,7 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
         return {k: v for k, v in finished.items() if k not in FINAL_RUN_KEYS}
 
     eval_env = stack.enter_context(make_env(cfg.env, cfg.eval_envs,
-                                           env_seed(cfg.seed + 1_000_003, resume_step),
+                                           env_seed(cfg.seed + EVAL_SEED_OFFSET, resume_step),
                                            cfg.env_workers))
     spec = env.action_spec
     agent = make_agent(cfg.agent, spec)
