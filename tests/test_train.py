@@ -414,15 +414,22 @@ def test_env_and_preset_flags_are_checked_like_the_others(args, expected):
 
 
 @CATCH_RUNS
-def test_a_finished_run_rerun_keeps_its_final_evaluation(tmp_path, trained, capsys):
-    """The same command again: no training, no new evaluation, no file touched; its entry is
-    the final evaluation of final.json."""
+def test_a_finished_run_rerun_keeps_its_final_evaluation(tmp_path, trained, capsys,
+                                                         monkeypatch):
+    """The same command again: no env started, no training, no new evaluation, no file
+    touched; its entry is the final evaluation of final.json."""
     logdir = tmp_path / "run"
     shutil.copytree(trained, logdir)
     before = snapshot(logdir)
     capsys.readouterr()
+
+    def no_env(*args, **kwargs):
+        raise AssertionError("a finished run started an env")
+
+    monkeypatch.setattr(train, "make_env", no_env)
     entry = train.train(train.parse_config(tiny_args(steps=TINY_STEPS, checkpoint_every=26,
                                                      logdir=logdir)))
+    monkeypatch.undo()
     assert "has finished its 52 steps" in capsys.readouterr().err
     final = json.loads((logdir / "final.json").read_text())
     assert entry == {k: v for k, v in final.items() if k not in train.FINAL_RUN_KEYS}

@@ -40,7 +40,7 @@ from twister_jax.checkpoint import (
     write_run_config,
 )
 from twister_jax.config import TrainConfig
-from twister_jax.envs import ENV_FAMILIES, make_env
+from twister_jax.envs import ENV_FAMILIES, check_name, make_env
 from twister_jax.envs.atari import has_reference_scores, human_normalized_score
 from twister_jax.envs.base import VecEnv
 from twister_jax.logs import Logger, open_loop_grid
@@ -191,14 +191,12 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
     logdir = cfg.logdir or os.path.join("logs", f"{cfg.env.replace(':', '-')}-{cfg.preset}"
                                                 f"-seed{cfg.seed}")
     check_counts(cfg)
-    ckpt_dir = os.path.join(logdir, "checkpoints")
-    resume_step = latest_step(ckpt_dir)
-    try:
-        env = stack.enter_context(make_env(cfg.env, cfg.num_envs, env_seed(cfg.seed, resume_step),
-                                           cfg.env_workers if cfg.num_envs > 1 else 0))
+    try:  # an unknown env is refused before the logdir is looked at
+        check_name(cfg.env)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    os.makedirs(logdir, exist_ok=True)
+    ckpt_dir = os.path.join(logdir, "checkpoints")
+    resume_step = latest_step(ckpt_dir)
     run_config = config_to_dict(dataclasses.replace(cfg, logdir=logdir))
     try:  # config.json is written only once the checkpoint too is known to fit
         same_run = check_run_config(logdir, run_config, write=False,
@@ -215,6 +213,9 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
               f"final.json (raise --steps to train on)", file=sys.stderr)
         return {k: v for k, v in finished.items() if k not in FINAL_RUN_KEYS}
 
+    env = stack.enter_context(make_env(cfg.env, cfg.num_envs, env_seed(cfg.seed, resume_step),
+                                       cfg.env_workers if cfg.num_envs > 1 else 0))
+    os.makedirs(logdir, exist_ok=True)
     eval_env = stack.enter_context(make_env(cfg.env, cfg.eval_envs,
                                            env_seed(cfg.seed + EVAL_SEED_OFFSET, resume_step),
                                            cfg.env_workers))
