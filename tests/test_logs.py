@@ -10,6 +10,7 @@ import imageio.v3 as iio
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tensorboardX import event_file_writer
 from tensorboardX.proto import event_pb2
 
 from twister_jax.logs import SEPARATOR_RGB, Logger, open_loop_grid, read_jsonl
@@ -69,14 +70,15 @@ def test_video_is_a_readable_gif(tmp_path):
 
 
 def read_events(logdir) -> list[event_pb2.Event]:
-    """The events of `<logdir>/tb`'s one event file, parsed from its TFRecord framing: length
+    """The events of `<logdir>/tb`'s event files, parsed from their TFRecord framing: length
     (uint64), its CRC, the serialised Event, its CRC."""
-    (path,) = glob.glob(str(logdir / "tb" / "events.out.tfevents.*"))
-    data, i, events = open(path, "rb").read(), 0, []
-    while i < len(data):
-        (length,) = struct.unpack("<Q", data[i:i + 8])
-        events.append(event_pb2.Event.FromString(data[i + 12:i + 12 + length]))
-        i += 12 + length + 4
+    events = []
+    for path in sorted(glob.glob(str(logdir / "tb" / "events.out.tfevents.*"))):
+        data, i = open(path, "rb").read(), 0
+        while i < len(data):
+            (length,) = struct.unpack("<Q", data[i:i + 8])
+            events.append(event_pb2.Event.FromString(data[i + 12:i + 12 + length]))
+            i += 12 + length + 4
     return events
 
 
@@ -103,6 +105,17 @@ def test_tensorboard_restart_is_marked_at_the_purge_step(tmp_path):
         log.scalars(3, {"a": 1.0})
     (restart,) = [e for e in read_events(tmp_path) if e.HasField("session_log")]
     assert restart.session_log.status == event_pb2.SessionLog.START and restart.step == 3
+
+
+def test_two_writers_in_the_same_second_keep_both_files(tmp_path, monkeypatch):
+    """An event file is named by the second it opened in: a rerun in the same second (one that
+    fails fast, then resumes) writes a file of its own instead of truncating the first one."""
+    monkeypatch.setattr(event_file_writer.time, "time", lambda: 1_700_000_000.0)
+    for step in (1, 2):
+        with Logger(tmp_path) as log:
+            log.scalars(step, {"a": float(step)})
+    assert len(os.listdir(tmp_path / "tb")) == 2
+    assert sorted(e.step for e in read_events(tmp_path) if e.summary.value) == [1, 2]
 
 
 def test_open_loop_grid_layout():

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import uuid
 import warnings
 from typing import Any
 
@@ -48,8 +49,10 @@ class Logger:
         if tensorboard:
             from tensorboardX import SummaryWriter
 
+            # The file is named by the second and the host: the suffix keeps a second writer
+            # in the same second (a quick rerun) from truncating the first one's file.
             self._tb = SummaryWriter(os.path.join(self.logdir, "tb"), purge_step=purge_step,
-                                     flush_secs=10)
+                                     flush_secs=10, filename_suffix=f".{uuid.uuid4().hex[:8]}")
 
     def scalars(self, step: int, values: dict[str, Any], stream: str = "metrics") -> None:
         """Appends `{"step": step, **values}` to `<stream>.jsonl` and to TensorBoard.
