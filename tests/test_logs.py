@@ -60,6 +60,17 @@ def test_purge_step_drops_the_rows_from_it_on(tmp_path):
     assert read_jsonl(tmp_path / "scores.jsonl") == []
 
 
+def test_a_stream_purge_step_overrides_purge_step_for_that_stream(tmp_path):
+    with Logger(tmp_path, tensorboard=False) as log:
+        for step in (1, 2):
+            log.scalars(step, {"a": float(step)})
+            log.scalars(step, {"s": float(step)}, stream="scores")
+    with Logger(tmp_path, tensorboard=False, purge_step=3, stream_purge_steps={"scores": 2}):
+        pass
+    assert [row["step"] for row in read_jsonl(tmp_path / "metrics.jsonl")] == [1, 2]
+    assert read_jsonl(tmp_path / "scores.jsonl") == [{"step": 1, "s": 1.0}]
+
+
 def test_video_is_a_readable_gif(tmp_path):
     frames = np.random.default_rng(0).integers(0, 256, (6, 64, 64, 3), dtype=np.uint8)
     with Logger(tmp_path, tensorboard=False) as log:

@@ -435,11 +435,15 @@ def test_a_finished_run_rerun_keeps_its_final_evaluation(tmp_path, trained, caps
     assert entry == {k: v for k, v in final.items() if k not in train.FINAL_RUN_KEYS}
     assert "return_mean" in entry and snapshot(logdir) == before
 
-    # A final evaluation cut short (no final.json): the rerun evaluates and writes it.
+    # A final evaluation cut short before final.json, after its score row: the rerun
+    # evaluates, writes final.json, and leaves one final row, its own.
     (logdir / "final.json").unlink()
-    train.train(train.parse_config(tiny_args(steps=TINY_STEPS, checkpoint_every=26,
-                                             logdir=logdir)))
+    entry = train.train(train.parse_config(tiny_args(steps=TINY_STEPS, checkpoint_every=26,
+                                                     logdir=logdir)))
     assert json.loads((logdir / "final.json").read_text())["agent_steps"] == TINY_STEPS
+    finals = [row for row in read_jsonl(logdir / "scores.jsonl") if row["final"]]
+    assert finals == [{"step": TINY_STEPS, **entry}]
+    assert read_jsonl(logdir / "metrics.jsonl") == read_jsonl(trained / "metrics.jsonl")
 
 
 @CATCH_RUNS

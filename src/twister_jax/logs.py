@@ -34,17 +34,19 @@ class Logger:
     """Appends scalars to jsonl files and TensorBoard; writes GIF videos and PNG images."""
 
     def __init__(self, logdir: str | os.PathLike, tensorboard: bool = True,
-                 purge_step: int | None = None):
+                 purge_step: int | None = None, stream_purge_steps: dict[str, int] | None = None):
         """purge_step: on resume, the rows of every `<stream>.jsonl` from this step on are
         deleted (and unreadable lines, such as one cut short by a crash), and TensorBoard hides
-        the earlier runs' events from this step on."""
+        the earlier runs' events from this step on. stream_purge_steps: another step for some
+        streams' jsonl files (TensorBoard keeps purge_step)."""
         self.logdir = os.fspath(logdir)
         os.makedirs(self.logdir, exist_ok=True)
         self._files: dict[str, Any] = {}
-        if purge_step is not None:
-            for name in sorted(os.listdir(self.logdir)):
-                if name.endswith(".jsonl"):
-                    _purge_jsonl(os.path.join(self.logdir, name), purge_step)
+        stream_purge_steps = stream_purge_steps or {}
+        for name in sorted(os.listdir(self.logdir)):
+            step = stream_purge_steps.get(name.removesuffix(".jsonl"), purge_step)
+            if name.endswith(".jsonl") and step is not None:
+                _purge_jsonl(os.path.join(self.logdir, name), step)
         self._tb = None
         if tensorboard:
             from tensorboardX import SummaryWriter

@@ -246,12 +246,15 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
     # A resumed run drops the rows and events that the stopped run wrote after its checkpoint:
     # every row of an iteration is logged at the step that the iteration reaches, so those after
     # checkpoint s are at steps above s, and those before at s or below. The same run without a
-    # checkpoint starts over, so it drops the rows of one that stopped before its first.
+    # checkpoint starts over, so it drops the rows of one that stopped before its first. The
+    # final evaluation alone comes after the last checkpoint at its step: a rerun that has only
+    # that evaluation left drops the score row of the one cut short before final.json.
     if resume_step is not None:
         purge_step = resume_step + 1
     else:
         purge_step = 0 if same_run else None  # a logdir new to the run: its files are not ours
-    logger = Logger(logdir, purge_step=purge_step)
+    redo_final = {SCORES: last_step} if resume_step == last_step else None
+    logger = Logger(logdir, purge_step=purge_step, stream_purge_steps=redo_final)
     metrics_buf = MetricBuffer()
     prefill = max(cfg.prefill, cfg.agent.seq_len * cfg.num_envs)  # a window in every stream
     pstate = agent.initial_policy_state(cfg.num_envs)
@@ -290,7 +293,7 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
         key = jax.random.fold_in(key_eval, counters["agent_steps"])
         returns, frames = evaluate(agent, state, eval_env, episodes, key, record=cfg.video)
         entry = {**score_entry(cfg.env, returns), "final": final}
-        logger.scalars(counters["agent_steps"], entry, stream="scores")
+        logger.scalars(counters["agent_steps"], entry, stream=SCORES)
         if cfg.video and frames is not None:
             logger.video("eval", frames, counters["agent_steps"])
         if cfg.video and replay.num_windows:
@@ -365,6 +368,7 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
 
 
 FINAL_FILE = "final.json"
+SCORES = "scores"  # the stream of every evaluation's score entry: scores.jsonl
 FINAL_RUN_KEYS = ("env", "seed", "agent_steps", "updates")  # final.json's, besides the entry's
 
 
