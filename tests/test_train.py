@@ -532,3 +532,31 @@ def test_same_seed_same_first_20_updates(tmp_path, trained):
 
     a, b = first_updates(trained), first_updates(other)
     assert len(a) == 20 and a == b
+
+
+@CATCH_RUNS
+def test_replay_draws_and_prefill_actions_are_independent_streams(tmp_path, monkeypatch):
+    """The replay's window draws and the prefill's random actions come from generators of their
+    own: the same seed in both would make the first training windows a function of the first
+    random actions."""
+    replays, action_rngs = [], []
+
+    class RecordingReplay(train.Replay):
+        def __init__(self, *args):
+            super().__init__(*args)
+            replays.append(self)
+
+    class FirstAction(Exception):
+        pass
+
+    def stop_at_first_action(rng, n, spec):
+        action_rngs.append(rng)
+        raise FirstAction
+
+    monkeypatch.setattr(train, "Replay", RecordingReplay)
+    monkeypatch.setattr(train, "random_actions", stop_at_first_action)
+    with pytest.raises(FirstAction):
+        train.train(train.parse_config(tiny_args(steps=TINY_STEPS, logdir=tmp_path / "run")))
+    (replay,), (rng,) = replays, action_rngs
+    assert rng is not replay._rng
+    assert not np.array_equal(rng.integers(0, 2**32, 16), replay._rng.integers(0, 2**32, 16))

@@ -34,7 +34,7 @@ class Replay:
         obs_shape: tuple[int, ...],
         action_dim: int,
         seq_len: int,
-        seed: int,
+        seed: int | np.random.SeedSequence,
     ):
         self.num_envs = num_envs
         self.stream_capacity = capacity // num_envs

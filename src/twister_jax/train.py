@@ -224,9 +224,11 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
     root = jax.random.PRNGKey(cfg.seed)
     key_init, key_train, key_act, key_eval = jax.random.split(root, 4)
     state = agent.init(key_init)
+    # Two independent streams: the replay's window draws and the prefill's random actions.
+    replay_seed, host_seed = np.random.SeedSequence(cfg.seed).spawn(2)
     replay = Replay(cfg.replay_capacity, cfg.num_envs, env.obs_shape, spec.dim,
-                    cfg.agent.seq_len, cfg.seed)
-    host_rng = np.random.default_rng(cfg.seed)
+                    cfg.agent.seq_len, replay_seed)
+    host_rng = np.random.default_rng(host_seed)
     ckpt = stack.enter_context(Checkpointer(ckpt_dir))
     counters = {"agent_steps": 0, "updates": 0, "episodes": 0, "update_credit": 0.0,
                 "elapsed_s": 0.0}  # the loop's wall time, summed over the run's processes
