@@ -263,8 +263,9 @@ def dmc(env: str = "dmc:walker_run") -> TrainConfig:
 def debug(env: str = "builtin:catch") -> TrainConfig:
     """A few minutes on 2 CPU cores: the debug agent, 1 update per agent step on batches of
     4 x 8 (on a CPU more updates beat bigger batches; catch episodes last 3 steps), 1,800 steps.
-    On builtin:catch the greedy return goes from the random policy's -0.5 to +0.78 to +1 (seeds 0
-    to 3; at 1,200 steps seed 0 was at +0.25, below the tests' bar of +0.5)."""
+    On builtin:catch the greedy return goes from the random policy's -0.5 to +1 (seeds 0 to 3,
+    experiments/results/catch-debug-cpu-2026-12-20.json; at 1,200 steps they were at +0.375 to
+    +0.875, seed 0 below the tests' bar of +0.5)."""
     dmc_like = env.startswith("dmc:")
     return TrainConfig(env=env, preset="debug", steps=1_800, num_envs=4 if dmc_like else 1,
                        updates_per_step=0.25 if dmc_like else 1.0, prefill=256,
