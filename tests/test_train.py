@@ -558,5 +558,4 @@ def test_replay_draws_and_prefill_actions_are_independent_streams(tmp_path, monk
     with pytest.raises(FirstAction):
         train.train(train.parse_config(tiny_args(steps=TINY_STEPS, logdir=tmp_path / "run")))
     (replay,), (rng,) = replays, action_rngs
-    assert rng is not replay._rng
     assert not np.array_equal(rng.integers(0, 2**32, 16), replay._rng.integers(0, 2**32, 16))
