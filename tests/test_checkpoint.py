@@ -327,10 +327,15 @@ def test_check_run_config(tmp_path):
     wider = {**longer, "agent": {"width": 128, "channels": (8, 16)}}
     with pytest.raises(RunMismatch, match=r"--agent\.width is 64 there and 128 now") as info:
         check_run_config(tmp_path, wider)
-    assert isinstance(info.value, ValueError)
+    assert isinstance(info.value, ValueError) and "by hand" not in str(info.value)
     assert json.loads((tmp_path / "config.json").read_text())["agent"]["width"] == 64
-    with pytest.raises(RunMismatch, match=r"--extra is '<absent>' there and 1 now"):
+    edit = r"new or gone \(another version of twister_jax wrote the file\), edit config.json"
+    with pytest.raises(RunMismatch, match=r"--extra is not recorded there and is 1 now \(only "
+                                          r"--steps .*another --logdir; where an option is "
+                                          + edit):
         check_run_config(tmp_path, {**longer, "extra": 1})
+    with pytest.raises(RunMismatch, match=r"--seed is 0 there and no longer an option .*" + edit):
+        check_run_config(tmp_path, {k: v for k, v in longer.items() if k != "seed"})
     with pytest.raises(RunMismatch, match=r"--seed is 0 there and 1 now; --agent\.width is 64 "
                                           r"there and 128 now \(only --steps may change"):
         check_run_config(tmp_path, {**wider, "seed": 1})

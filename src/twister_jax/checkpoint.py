@@ -370,9 +370,6 @@ def _may_differ(key: str, allowed: Iterable[str]) -> bool:
                for a in allowed)
 
 
-_ABSENT = "<absent>"
-
-
 def flag_name(key: str) -> str:
     """A config key's command-line flag: 'agent.optim.wm_lr' -> '--agent.optim.wm-lr'."""
     return "--" + key.replace("_", "-")
@@ -387,8 +384,9 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
     Keys compare by dotted path ('agent.optim.wm_lr'); an entry of `keys_that_may_differ`
     matches the full path, everything below it, or the last name of a path. Returns True when a
     config.json was there (a resumed run). Raises RunMismatch naming every other key that
-    differs, as its command-line flag with both values (or a config.json that is not a JSON
-    object), and then leaves the file as it was.
+    differs, as its command-line flag with both values (a key that only one of the two has, as
+    an option that is new or gone), or a config.json that is not a JSON object, and then leaves
+    the file as it was.
     """
     logdir = os.fspath(logdir)
     keys_that_may_differ = tuple(keys_that_may_differ)
@@ -406,16 +404,27 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
             raise RunMismatch(f"{path} holds a JSON {type(old).__name__}, not an object; "
                               f"{remove}")
         a, b = _flatten(old), _flatten(new)
-        differ = []
+        differ, unknown = [], False
         for key in list(b) + [k for k in a if k not in b]:
-            before, now = a.get(key, _ABSENT), b.get(key, _ABSENT)
-            if before != now and not _may_differ(key, keys_that_may_differ):
-                differ.append(f"{flag_name(key)} is {before!r} there and {now!r} now")
+            if _may_differ(key, keys_that_may_differ) or (key in a and key in b
+                                                          and a[key] == b[key]):
+                continue
+            if key not in a:  # an option that the version which wrote the file did not have
+                unknown = True
+                differ.append(f"{flag_name(key)} is not recorded there and is {b[key]!r} now")
+            elif key not in b:
+                unknown = True
+                differ.append(f"{flag_name(key)} is {a[key]!r} there and no longer an option")
+            else:
+                differ.append(f"{flag_name(key)} is {a[key]!r} there and {b[key]!r} now")
         if differ:
             allowed = ", ".join(flag_name(k) for k in keys_that_may_differ)
+            fix = ("; where an option is new or gone (another version of twister_jax wrote "
+                   "the file), edit config.json by hand if that run did the same"
+                   if unknown else "")
             raise RunMismatch(f"{path} records a different run: {'; '.join(differ)} (only "
                               f"{allowed} may change on resume); pass that run's flags, or "
-                              f"another --logdir")
+                              f"another --logdir{fix}")
     if write:
         write_run_config(logdir, config_dict)
     return existed
