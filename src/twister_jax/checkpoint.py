@@ -353,12 +353,12 @@ def _canonical(obj: Any) -> Any:
     return json.loads(json.dumps(obj))
 
 
-def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     """{'a': {'b': 1}} -> {'a.b': 1}; empty dicts stay leaves."""
     out = {}
     for k, v in d.items():
         if isinstance(v, dict) and v:
-            out.update(_flatten(v, f"{prefix}{k}."))
+            out.update(flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -403,7 +403,7 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
         if not isinstance(old, dict):
             raise RunMismatch(f"{path} holds a JSON {type(old).__name__}, not an object; "
                               f"{remove}")
-        a, b = _flatten(old), _flatten(new)
+        a, b = flatten(old), flatten(new)
         differ, unknown = [], False
         for key in list(b) + [k for k in a if k not in b]:
             if _may_differ(key, keys_that_may_differ) or (key in a and key in b
