@@ -1,24 +1,28 @@
 """Scores of finished runs against the paper's: `python -m twister_jax.scores logs` (see `--help`).
 
-Finds every run directory (one with a `config.json`) under the paths given, reads the final
-evaluation of each that finished (`final.json`), and groups the runs by env, preset and agent
-steps. Each group's score is the mean over its seeds of the final evaluations' mean returns,
-with their standard deviation over seeds (ddof 0) and, for the benchmarks' tasks, the paper's
-TWISTER score (its tables `results_atari100k` and `results_dmc_1M`, means over 5 seeds). On
-Atari the human-normalised score is `(score - random) / (human - random)` with the paper's
-random and human scores.
+Finds every run directory (one with a `config.json`) under the paths given, symbolic links
+followed, and reads the final evaluation of each that finished: a `final.json` at the config's
+`--steps` (a run trained on since its `final.json` counts as unfinished). The runs are grouped
+by env (Atari games by their canonical names), preset and agent steps. Each group's score is the
+mean over its seeds of the final evaluations' mean returns, with their standard deviation over
+seeds (ddof 0) and, for the benchmarks' tasks, the paper's TWISTER score (its tables
+`results_atari100k` and `results_dmc_1M`, means over 5 seeds). On Atari the human-normalised
+score is `(score - random) / (human - random)` with the paper's random and human scores.
 
 The benchmark summaries take the groups of the benchmark's preset (`atari100k`, `dmc`), one per
 game or task, and give the mean and the median over them (on Atari of the human-normalised
 scores, and the number of games above the human score), next to the paper's over the same games
-or tasks: a subset of the 26 games or 20 tasks compares like with like. Where a game or task has
-several groups of its preset (other step counts), the summary is left out and says why.
+or tasks: a subset of the 26 games or 20 tasks compares like with like. They name the games or
+tasks run for fewer agent steps than the preset's. Where a game or task has several groups of
+its preset (other step counts), the summary is left out and says why.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import os
 import sys
 from collections.abc import Iterable, Sequence
@@ -27,7 +31,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from twister_jax.checkpoint import CONFIG_FILE, flag_name, flatten
-from twister_jax.envs.atari import ATARI100K_SCORES, human_normalized_score
+from twister_jax.config import PRESETS
+from twister_jax.envs.atari import ATARI100K_SCORES, canonical_game, human_normalized_score
 from twister_jax.train import FINAL_FILE, KEYS_THAT_MAY_DIFFER_ON_RESUME, UsageError, read_final
 
 # TWISTER's column of the paper's Atari 100k table: mean scores over 5 seeds at 100k agent steps.
@@ -63,6 +68,14 @@ class Run(NamedTuple):
     final: dict[str, Any]
 
 
+class Skipped(NamedTuple):
+    """A run directory left out of the scores, and why: unfinished, or unreadable."""
+
+    logdir: str
+    why: str
+    unfinished: bool = False
+
+
 class Group(NamedTuple):
     env: str
     preset: str
@@ -78,29 +91,64 @@ class Group(NamedTuple):
         return np.array([r.final["return_mean"] for r in self.runs], np.float64)
 
 
-def find_runs(paths: Iterable[str]) -> tuple[list[Run], list[str]]:
-    """The finished runs (config.json and final.json) under `paths`, and the run directories
-    without a final.json (unfinished, or killed before the final evaluation), both sorted."""
-    dirs = set()
+def find_runs(paths: Iterable[str]) -> tuple[list[Run], list[Skipped], list[Skipped]]:
+    """The finished runs under `paths` (directories with a config.json, searched recursively,
+    symbolic links followed, each directory once), the unfinished ones (no final.json, or one
+    below the config's --steps: a run trained on), and the unreadable ones, each sorted."""
+    dirs, seen, unreadable = set(), set(), []
+    onerror = lambda e: unreadable.append(Skipped(e.filename, f"cannot be read ({e.strerror})"))
     for path in paths:
         if not os.path.isdir(path):
             raise UsageError(f"{path!r} is not a directory")
-        for root, _, files in os.walk(path):
+        for root, subdirs, files in os.walk(path, onerror=onerror, followlinks=True):
+            real = os.path.realpath(root)
+            if real in seen:  # a link to a directory seen already (or a cycle)
+                subdirs.clear()
+                continue
+            seen.add(real)
             if CONFIG_FILE in files:
-                dirs.add(os.path.normpath(root))
+                dirs.add(real)
     runs, unfinished = [], []
     for logdir in sorted(dirs):
-        final = read_final(logdir)
-        try:
-            with open(os.path.join(logdir, CONFIG_FILE)) as f:
-                config = json.load(f)
-        except (OSError, ValueError):
-            config = None
-        if final is None or not isinstance(config, dict):
-            unfinished.append(logdir)
+        run = read_run(logdir)
+        if isinstance(run, Run):
+            runs.append(run)
         else:
-            runs.append(Run(logdir, config, final))
-    return runs, unfinished
+            (unfinished if run.unfinished else unreadable).append(run)
+    return runs, unfinished, sorted(unreadable)
+
+
+def read_run(logdir: str) -> Run | Skipped:
+    """The finished run of `logdir` (the Atari game's name made canonical: `jamesbond` ->
+    `james_bond`), or why it is left out."""
+    try:
+        with open(os.path.join(logdir, CONFIG_FILE)) as f:
+            config = json.load(f)
+    except (OSError, ValueError) as e:
+        return Skipped(logdir, f"{CONFIG_FILE} cannot be read ({e})")
+    if not isinstance(config, dict) or not isinstance(config.get("preset", ""), str):
+        return Skipped(logdir, f"{CONFIG_FILE} is not a run's config")
+    if not os.path.exists(os.path.join(logdir, FINAL_FILE)):
+        return Skipped(logdir, f"no {FINAL_FILE}", unfinished=True)
+    final = read_final(logdir)
+    if not isinstance(final, dict):
+        return Skipped(logdir, f"{FINAL_FILE} cannot be read, or is not a JSON object")
+    env, ret = final.get("env"), final.get("return_mean")
+    if not (isinstance(env, str) and ":" in env and all(
+            isinstance(final.get(k), int) and not isinstance(final[k], bool)
+            for k in ("seed", "agent_steps"))
+            and isinstance(ret, int | float) and not isinstance(ret, bool) and math.isfinite(ret)):
+        return Skipped(logdir, f"{FINAL_FILE} lacks a valid env, seed, agent_steps or "
+                               f"return_mean (a finite number)")
+    steps = config.get("steps")
+    if isinstance(steps, int) and final["agent_steps"] < steps:
+        return Skipped(logdir, f"{FINAL_FILE} is at agent step {final['agent_steps']:,} of "
+                               f"--steps {steps:,} (trained on since)", unfinished=True)
+    family, task = env.split(":", 1)
+    if family == "atari":
+        with contextlib.suppress(ValueError):  # a game unknown to this ALE keeps its name
+            final = {**final, "env": f"atari:{canonical_game(task)}"}
+    return Run(logdir, config, final)
 
 
 def group_runs(runs: Sequence[Run]) -> list[Group]:
@@ -170,9 +218,12 @@ def benchmark_summary(family: str, entries: Sequence[dict[str, Any]]) -> dict[st
                       else ("return_mean", "paper"))
     ours = np.array([chosen[t][0][key] for t in tasks])
     theirs = np.array([chosen[t][0][paper_key] for t in tasks])
+    steps = PRESETS[preset]().steps
     summary = {"preset": preset, "tasks": tasks, "of": len(paper),
                "mean": float(ours.mean()), "median": float(np.median(ours)),
-               "paper_mean": float(theirs.mean()), "paper_median": float(np.median(theirs))}
+               "paper_mean": float(theirs.mean()), "paper_median": float(np.median(theirs)),
+               "paper_agent_steps": steps,
+               "fewer_steps": [t for t in tasks if chosen[t][0]["agent_steps"] < steps]}
     if family == "atari":
         summary["superhuman"] = int((ours > 1).sum())
         summary["paper_superhuman"] = int((theirs > 1).sum())
@@ -181,14 +232,16 @@ def benchmark_summary(family: str, entries: Sequence[dict[str, Any]]) -> dict[st
 
 def summarise(paths: Iterable[str]) -> dict[str, Any]:
     """Everything `python -m twister_jax.scores` prints, as a JSON-able dict."""
-    runs, unfinished = find_runs(paths)
+    runs, unfinished, unreadable = find_runs(paths)
     groups = group_runs(runs)
     entries = [group_entry(g) for g in groups]
     for entry, group in zip(entries, groups, strict=True):
         warnings = check_group(group)
         if warnings:
             entry["warnings"] = warnings
-    out: dict[str, Any] = {"groups": entries, "unfinished": unfinished}
+    out: dict[str, Any] = {"groups": entries,
+                           "unfinished": [s._asdict() for s in unfinished],
+                           "unreadable": [s._asdict() for s in unreadable]}
     for family in BENCHMARKS:
         summary = benchmark_summary(family, entries)
         if summary is not None:
@@ -230,10 +283,12 @@ def format_summary(result: dict[str, Any]) -> str:
         text += f"; the paper on the same: {fmt(s['paper_mean'])}, {fmt(s['paper_median'])}"
         if family == "atari":
             text += f", {s['paper_superhuman']}"
+        if s["fewer_steps"]:
+            text += (f" ({', '.join(s['fewer_steps'])} at fewer agent steps than the paper's "
+                     f"{s['paper_agent_steps']:,})")
         lines.append(text)
-    if result["unfinished"]:
-        lines.append(f"{len(result['unfinished'])} run(s) without {FINAL_FILE} (unfinished) left "
-                     f"out: {', '.join(result['unfinished'])}")
+    for key in ("unfinished", "unreadable"):
+        lines += [f"{key}, left out: {s['logdir']}: {s['why']}" for s in result[key]]
     return "\n".join(lines)
 
 
@@ -252,17 +307,21 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:
         result = summarise(args.paths)
-        if not result["groups"] and not result["unfinished"]:
+        if not (result["groups"] or result["unfinished"] or result["unreadable"]):
             raise UsageError(f"no run directory (one with a {CONFIG_FILE}) under "
                              f"{', '.join(args.paths)}")
+        if args.out:
+            try:
+                with open(args.out, "w") as f:
+                    json.dump(result, f, indent=2)
+                    f.write("\n")
+            except OSError as e:
+                raise UsageError(f"--out {args.out}: {e.strerror}") from None
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(format_summary(result))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=2)
-            f.write("\n")
         print(f"wrote {args.out}")
     return 0
 
