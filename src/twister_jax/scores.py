@@ -155,7 +155,7 @@ def group_runs(runs: Sequence[Run]) -> list[Group]:
     """The runs grouped by (env, preset, agent steps), sorted by those."""
     groups: dict[tuple[str, str, int], list[Run]] = {}
     for run in runs:
-        key = (run.final["env"], run.config.get("preset", ""), int(run.final["agent_steps"]))
+        key = (run.final["env"], run.config.get("preset", ""), run.final["agent_steps"])
         groups.setdefault(key, []).append(run)
     return [Group(*key, tuple(sorted(g, key=lambda r: r.final["seed"])))
             for key, g in sorted(groups.items())]
