@@ -353,12 +353,12 @@ def _canonical(obj: Any) -> Any:
     return json.loads(json.dumps(obj))
 
 
-def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     """{'a': {'b': 1}} -> {'a.b': 1}; empty dicts stay leaves."""
     out = {}
     for k, v in d.items():
         if isinstance(v, dict) and v:
-            out.update(flatten(v, f"{prefix}{k}."))
+            out.update(_flatten(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -368,6 +368,17 @@ def _may_differ(key: str, allowed: Iterable[str]) -> bool:
     """True when `key` equals an allowed key, lies below one, or ends with one's name."""
     return any(key == a or key.startswith(a + ".") or key.rsplit(".", 1)[-1] == a
                for a in allowed)
+
+
+def config_differences(a: dict, b: dict, keys_that_may_differ: Iterable[str] = ()) -> list[str]:
+    """The dotted keys ('agent.optim.wm_lr') whose values differ between the nested configs `a`
+    and `b`, or that only one has, in `b`'s order and then `a`'s, leaving out those that may
+    differ (an entry of `keys_that_may_differ` matches the full path, everything below it, or
+    the last name of a path)."""
+    a, b = _flatten(a), _flatten(b)
+    keys = list(b) + [k for k in a if k not in b]
+    return [k for k in keys if not _may_differ(k, keys_that_may_differ)
+            and (k not in a or k not in b or a[k] != b[k])]
 
 
 def flag_name(key: str) -> str:
@@ -381,9 +392,8 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
     """Compares `config_dict` with `<logdir>/config.json`, then (unless `write` is False: see
     `write_run_config`) writes it there.
 
-    Keys compare by dotted path ('agent.optim.wm_lr'); an entry of `keys_that_may_differ`
-    matches the full path, everything below it, or the last name of a path. Returns True when a
-    config.json was there (a resumed run). Raises RunMismatch naming every other key that
+    Keys compare as in `config_differences`. Returns True when a config.json was there (a
+    resumed run). Raises RunMismatch naming every other key that
     differs, as its command-line flag with both values (a key that only one of the two has, as
     an option that is new or gone), or a config.json that is not a JSON object, and then leaves
     the file as it was.
@@ -403,12 +413,9 @@ def check_run_config(logdir: str | os.PathLike, config_dict: dict,
         if not isinstance(old, dict):
             raise RunMismatch(f"{path} holds a JSON {type(old).__name__}, not an object; "
                               f"{remove}")
-        a, b = flatten(old), flatten(new)
+        a, b = _flatten(old), _flatten(new)
         differ, unknown = [], False
-        for key in list(b) + [k for k in a if k not in b]:
-            if _may_differ(key, keys_that_may_differ) or (key in a and key in b
-                                                          and a[key] == b[key]):
-                continue
+        for key in config_differences(old, new, keys_that_may_differ):
             if key not in a:  # an option that the version which wrote the file did not have
                 unknown = True
                 differ.append(f"{flag_name(key)} is not recorded there and is {b[key]!r} now")

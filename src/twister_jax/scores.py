@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from twister_jax.checkpoint import CONFIG_FILE, flag_name, flatten
+from twister_jax.checkpoint import CONFIG_FILE, config_differences, flag_name
 from twister_jax.config import PRESETS
 from twister_jax.envs.atari import ATARI100K_SCORES, canonical_game, human_normalized_score
 from twister_jax.train import FINAL_FILE, KEYS_THAT_MAY_DIFFER_ON_RESUME, UsageError, read_final
@@ -168,12 +168,9 @@ def check_group(group: Group) -> list[str]:
     repeated = sorted({s for s in seeds if seeds.count(s) > 1})
     if repeated:
         warnings.append(f"seed {', '.join(map(str, repeated))} run more than once")
-    first = flatten(group.runs[0].config)
-    differ = set()
-    for run in group.runs[1:]:
-        other = flatten(run.config)
-        differ |= {k for k in first.keys() | other.keys() if first.get(k) != other.get(k)}
-    differ = sorted(k for k in differ if k not in KEYS_THAT_MAY_DIFFER_BETWEEN_SEEDS)
+    first = group.runs[0].config
+    differ = sorted({k for run in group.runs[1:] for k in config_differences(
+        first, run.config, KEYS_THAT_MAY_DIFFER_BETWEEN_SEEDS)})
     if differ:
         warnings.append(f"its runs differ in {', '.join(map(flag_name, differ))}")
     return warnings
