@@ -22,6 +22,7 @@ from twister_jax.checkpoint import (
     CheckpointMismatch,
     RunMismatch,
     check_run_config,
+    config_differences,
     numpy_rng_state,
     set_numpy_rng_state,
 )
@@ -340,6 +341,22 @@ def test_check_run_config(tmp_path):
                                           r"there and 128 now \(only --steps may change"):
         check_run_config(tmp_path, {**wider, "seed": 1})
     assert check_run_config(tmp_path, wider, keys_that_may_differ=("steps", "agent"))
+
+
+def test_config_differences():
+    a = {"steps": 1, "seed": 0, "agent": {"steps": 5, "steps_x": 1, "width": 64, "opt": {}},
+         "gone": 1}
+    b = {"steps": 2, "seed": 1, "agent": {"steps": 6, "steps_x": 2, "width": 64, "opt": {"lr": 1}},
+         "new": 1}
+    # b's keys in order, then those of a that b has not; an empty dict is a leaf.
+    assert config_differences(a, b) == ["steps", "seed", "agent.steps", "agent.steps_x",
+                                        "agent.opt.lr", "new", "agent.opt", "gone"]
+    # 'steps' matches the full path and a last name, not a longer name that starts with it;
+    # 'agent' matches everything below it.
+    assert config_differences(a, b, ("steps", "gone")) == ["seed", "agent.steps_x",
+                                                           "agent.opt.lr", "new", "agent.opt"]
+    assert config_differences(a, b, ("agent", "seed", "steps")) == ["new", "gone"]
+    assert config_differences(a, a) == []
 
 
 @pytest.mark.parametrize("content, expected", [

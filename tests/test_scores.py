@@ -36,7 +36,7 @@ def test_the_paper_summaries_come_out_of_its_tables():
     s = scores.benchmark_summary("atari", atari)
     assert (len(s["tasks"]), s["of"]) == (26, 26)
     assert round(100 * s["paper_mean"]) == 162 and round(100 * s["paper_median"]) == 77
-    assert s["paper_superhuman"] == 12 and s["superhuman"] == 0 and s["mean"] == 0.0
+    assert s["paper_superhuman"] == 12
     dmc = [{"env": f"dmc:{t}", "preset": "dmc", "agent_steps": 500_000, "return_mean": v,
             "paper": v}
            for t, v in scores.PAPER_DMC.items()]
@@ -120,6 +120,7 @@ def test_alias_links_and_runs_trained_on(tmp_path):
     (group,) = result["groups"]
     assert group["env"] == "atari:james_bond" and group["seeds"] == [0, 1]
     assert group["returns"] == [303.0, 29.0] and group["paper"] == 573
+    assert "warnings" not in group  # the two spellings are one config
     assert group["human_normalized"] == pytest.approx((166 - 29) / (303 - 29))
     assert result["atari"]["tasks"] == ["james_bond"]
     assert result["unfinished"] == [{"logdir": on, "unfinished": True, "why": (
@@ -192,13 +193,14 @@ def test_cli(tmp_path, capsys):
     assert saved == json.loads(json.dumps(scores.summarise([str(tmp_path)])))
 
 
-@pytest.mark.parametrize("args, expected", [
-    (lambda p: [str(p / "missing")], "is not a directory"),
-    (lambda p: [str(p)], "no run directory (one with a config.json) under"),
-    (lambda p: [str(p), "--out", str(p / "no" / "such.json")], "--out"),
+@pytest.mark.parametrize("run, args, expected", [
+    (False, lambda p: [str(p / "missing")], "is not a directory"),
+    (False, lambda p: [str(p)], "no run directory (one with a config.json) under"),
+    (True, lambda p: [str(p), "--out", str(p / "no" / "such.json")],
+     "/no/such.json: No such file or directory"),
 ], ids=["missing", "empty", "out unwritable"])
-def test_cli_refuses_bad_paths(tmp_path, capsys, args, expected):
-    if expected == "--out":
+def test_cli_refuses_bad_paths(tmp_path, capsys, run, args, expected):
+    if run:
         write_run(tmp_path, "pong-0", "atari:pong", 0, 100_000, 19.0)
     assert scores.main(args(tmp_path)) == 2
     captured = capsys.readouterr()

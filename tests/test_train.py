@@ -138,7 +138,7 @@ CATCH_RUNS = pytest.mark.xdist_group("catch-runs")
 
 
 @pytest.mark.extra  # 5 min on 2 cores: the single largest part of `make test` were it there
-@pytest.mark.slow(seconds=180)
+@pytest.mark.slow(seconds=320)
 def test_debug_preset_learns_catch(tmp_path, session_compilation_cache):
     """`make train` on a CPU: the debug preset from scratch, as is, in its own process with
     XLA's default optimisation level (the tests' -O0 makes its 1,545 updates slower)."""

@@ -147,7 +147,8 @@ def read_run(logdir: str) -> Run | Skipped:
     family, task = env.split(":", 1)
     if family == "atari":
         with contextlib.suppress(ValueError):  # a game unknown to this ALE keeps its name
-            final = {**final, "env": f"atari:{canonical_game(task)}"}
+            env = f"atari:{canonical_game(task)}"
+            final, config = {**final, "env": env}, {**config, "env": env}
     return Run(logdir, config, final)
 
 
