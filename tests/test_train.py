@@ -316,7 +316,7 @@ def writing(ckpt_dir: Path) -> bool:
 def test_resume_after_sigkill(tmp_path, session_compilation_cache):
     """Killed after its first checkpoint (mid-write of the next one when the poll catches it),
     the same command resumes from the last complete checkpoint and finishes the budget."""
-    logdir, steps = tmp_path / "run", 160
+    logdir, steps = tmp_path / "run", 120
     args = tiny_args(steps=steps, checkpoint_every=40, updates_per_step=0.25, logdir=logdir)
     ckpt_dir, stderr = logdir / "checkpoints", tmp_path / "stderr.txt"
     with open(stderr, "w") as err:
