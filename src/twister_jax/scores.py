@@ -32,7 +32,7 @@ import numpy as np
 
 from twister_jax.checkpoint import CONFIG_FILE, config_differences, flag_name
 from twister_jax.config import PRESETS
-from twister_jax.envs.atari import ATARI100K_SCORES, canonical_game, human_normalized_score
+from twister_jax.envs.atari import canonical_game, has_reference_scores, human_normalized_score
 from twister_jax.train import FINAL_FILE, KEYS_THAT_MAY_DIFFER_ON_RESUME, UsageError, read_final
 
 # TWISTER's column of the paper's Atari 100k table: mean scores over 5 seeds at 100k agent steps.
@@ -189,7 +189,7 @@ def group_entry(group: Group) -> dict[str, Any]:
     paper = BENCHMARKS.get(family, ("", {}))[1].get(task)
     if paper is not None:
         entry["paper"] = paper
-    if family == "atari" and task in ATARI100K_SCORES:
+    if family == "atari" and has_reference_scores(task):
         entry["human_normalized"] = human_normalized_score(task, entry["return_mean"])
         entry["paper_human_normalized"] = human_normalized_score(task, paper)
     return entry
