@@ -559,3 +559,16 @@ def test_replay_draws_and_prefill_actions_are_independent_streams(tmp_path, monk
         train.train(train.parse_config(tiny_args(steps=TINY_STEPS, logdir=tmp_path / "run")))
     (replay,), (rng,) = replays, action_rngs
     assert not np.array_equal(rng.integers(0, 2**32, 16), replay._rng.integers(0, 2**32, 16))
+
+
+def test_host_seeds_of_a_resumed_run_are_new():
+    """A fresh run's host streams come from its seed alone; a resumed one's from the seed and the
+    step, so a replay refilled from scratch does not draw the fresh run's windows again."""
+    def states(seed, step):
+        return [tuple(s.generate_state(4)) for s in train.host_seeds(seed, step)]
+
+    fresh = states(3, None)
+    assert fresh == [tuple(s.generate_state(4)) for s in np.random.SeedSequence(3).spawn(2)]
+    assert fresh[0] != fresh[1]
+    assert states(3, None) == fresh and states(3, 40) == states(3, 40)
+    assert len({*fresh, *states(3, 40), *states(3, 80), *states(4, 40)}) == 8

@@ -164,6 +164,15 @@ def env_seed(seed: int, resume_step: int | None) -> int:
     return int(np.random.SeedSequence([seed, resume_step]).generate_state(1)[0])
 
 
+def host_seeds(seed: int, resume_step: int | None) -> list[np.random.SeedSequence]:
+    """The seeds of the two host streams, the replay's window draws and the prefill's random
+    actions. On resume both states come back from the checkpoint and its replay; the step in the
+    seed matters where the replay is refilled from scratch, which then draws windows in a new
+    order rather than the fresh run's again over other contents."""
+    entropy = seed if resume_step is None else [seed, resume_step]
+    return np.random.SeedSequence(entropy).spawn(2)
+
+
 def to_device(batch: Batch) -> Batch:
     return jax.device_put(batch)
 
@@ -224,8 +233,7 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
     root = jax.random.PRNGKey(cfg.seed)
     key_init, key_train, key_act, key_eval = jax.random.split(root, 4)
     state = agent.init(key_init)
-    # Two independent streams: the replay's window draws and the prefill's random actions.
-    replay_seed, host_seed = np.random.SeedSequence(cfg.seed).spawn(2)
+    replay_seed, host_seed = host_seeds(cfg.seed, resume_step)
     replay = Replay(cfg.replay_capacity, cfg.num_envs, env.obs_shape, spec.dim,
                     cfg.agent.seq_len, replay_seed)
     host_rng = np.random.default_rng(host_seed)
