@@ -156,9 +156,10 @@ class MetricBuffer:
         return items[-1][0], {k: float(np.mean([m[k] for _, m in items])) for k in keys}
 
 
-def env_seed(seed: int, resume_step: int | None) -> int:
-    """An env's seed: `seed` itself, or on resume one drawn from it and the step resumed at, so
-    that a resumed run plays new episodes and not the first ones of the seed again."""
+def run_seed(seed: int, resume_step: int | None) -> int:
+    """The seed of a run's envs and host streams: `seed` itself, or on resume one drawn from it
+    and the step resumed at, so that a resumed run plays new episodes and not the first ones of
+    the seed again."""
     if resume_step is None:
         return seed
     return int(np.random.SeedSequence([seed, resume_step]).generate_state(1)[0])
@@ -166,11 +167,10 @@ def env_seed(seed: int, resume_step: int | None) -> int:
 
 def host_seeds(seed: int, resume_step: int | None) -> list[np.random.SeedSequence]:
     """The seeds of the two host streams, the replay's window draws and the prefill's random
-    actions. On resume both states come back from the checkpoint and its replay; the step in the
-    seed matters where the replay is refilled from scratch, which then draws windows in a new
-    order rather than the fresh run's again over other contents."""
-    entropy = seed if resume_step is None else [seed, resume_step]
-    return np.random.SeedSequence(entropy).spawn(2)
+    actions, from `run_seed`. On resume both states come back from the checkpoint and its
+    replay; the step in the seed matters where the replay is refilled from scratch, which then
+    draws windows in a new order rather than the fresh run's again over other contents."""
+    return np.random.SeedSequence(run_seed(seed, resume_step)).spawn(2)
 
 
 def to_device(batch: Batch) -> Batch:
@@ -222,11 +222,11 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
               f"final.json (raise --steps to train on)", file=sys.stderr)
         return {k: v for k, v in finished.items() if k not in FINAL_RUN_KEYS}
 
-    env = stack.enter_context(make_env(cfg.env, cfg.num_envs, env_seed(cfg.seed, resume_step),
+    env = stack.enter_context(make_env(cfg.env, cfg.num_envs, run_seed(cfg.seed, resume_step),
                                        cfg.env_workers if cfg.num_envs > 1 else 0))
     os.makedirs(logdir, exist_ok=True)
     eval_env = stack.enter_context(make_env(cfg.env, cfg.eval_envs,
-                                           env_seed(cfg.seed + EVAL_SEED_OFFSET, resume_step),
+                                           run_seed(cfg.seed + EVAL_SEED_OFFSET, resume_step),
                                            cfg.env_workers))
     spec = env.action_spec
     agent = make_agent(cfg.agent, spec)
