@@ -181,20 +181,30 @@ def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplo
     """The tiny run resumed from its checkpoint at 52 to 78: its final evaluation (at 52) stays,
     the metrics go on without a repeated update, and the resumed envs, those of training and
     of evaluation, start other episodes than the run's first ones (same seed, same steps
-    otherwise)."""
+    otherwise). The replay is seeded as `host_seeds` says for the step, which counts when it is
+    refilled rather than restored."""
     logdir = tmp_path / "run"
     shutil.copytree(trained, logdir)
-    seeds = []
+    seeds, replay_seeds = [], []
 
     def recording_make_env(name, num_envs, seed, *args, **kwargs):
         seeds.append(seed)
         return make_env(name, num_envs, seed, *args, **kwargs)
 
+    class RecordingReplay(train.Replay):
+        def __init__(self, *args):
+            super().__init__(*args)
+            replay_seeds.append(args[-1])
+
     monkeypatch.setattr(train, "make_env", recording_make_env)
+    monkeypatch.setattr(train, "Replay", RecordingReplay)
     with caplog.at_level(logging.WARNING):
         train.train(train.parse_config(tiny_args(steps=78, checkpoint_every=26, logdir=logdir)))
     fresh = json.loads((logdir / "config.json").read_text())["seed"]
     assert len(seeds) == 2 and not {fresh, fresh + train.EVAL_SEED_OFFSET} & set(seeds)
+    (replay_seed,) = replay_seeds
+    expected = train.host_seeds(fresh, 52)[0]
+    assert np.array_equal(replay_seed.generate_state(4), expected.generate_state(4))
     assert not caplog.records  # orbax's notes on a read-only manager are hidden
     metrics = read_jsonl(logdir / "metrics.jsonl")
     assert [row["updates"] for row in metrics] == list(range(1, 48))
