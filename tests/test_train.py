@@ -175,6 +175,20 @@ def test_tiny_run_writes_its_logs(trained):
         assert ckpt.all_steps() == [26, 52]
 
 
+def record_replays(monkeypatch) -> list[tuple[train.Replay, tuple]]:
+    """Makes `train` build its replays through a subclass that records each, with the arguments
+    it was built with, in the list returned."""
+    built = []
+
+    class RecordingReplay(train.Replay):
+        def __init__(self, *args):
+            super().__init__(*args)
+            built.append((self, args))
+
+    monkeypatch.setattr(train, "Replay", RecordingReplay)
+    return built
+
+
 @CATCH_RUNS
 def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplog,
                                                         monkeypatch):
@@ -185,24 +199,20 @@ def test_resume_plays_new_episodes_and_drops_later_rows(tmp_path, trained, caplo
     refilled rather than restored."""
     logdir = tmp_path / "run"
     shutil.copytree(trained, logdir)
-    seeds, replay_seeds = [], []
+    seeds = []
 
     def recording_make_env(name, num_envs, seed, *args, **kwargs):
         seeds.append(seed)
         return make_env(name, num_envs, seed, *args, **kwargs)
 
-    class RecordingReplay(train.Replay):
-        def __init__(self, *args):
-            super().__init__(*args)
-            replay_seeds.append(args[-1])
-
     monkeypatch.setattr(train, "make_env", recording_make_env)
-    monkeypatch.setattr(train, "Replay", RecordingReplay)
+    replays = record_replays(monkeypatch)
     with caplog.at_level(logging.WARNING):
         train.train(train.parse_config(tiny_args(steps=78, checkpoint_every=26, logdir=logdir)))
     fresh = json.loads((logdir / "config.json").read_text())["seed"]
     assert len(seeds) == 2 and not {fresh, fresh + train.EVAL_SEED_OFFSET} & set(seeds)
-    (replay_seed,) = replay_seeds
+    ((_, replay_args),) = replays
+    replay_seed = replay_args[-1]
     expected = train.host_seeds(fresh, 52)[0]
     assert np.array_equal(replay_seed.generate_state(4), expected.generate_state(4))
     assert not caplog.records  # orbax's notes on a read-only manager are hidden
@@ -549,12 +559,7 @@ def test_replay_draws_and_prefill_actions_are_independent_streams(tmp_path, monk
     """The replay's window draws and the prefill's random actions come from generators of their
     own: the same seed in both would make the first training windows a function of the first
     random actions."""
-    replays, action_rngs = [], []
-
-    class RecordingReplay(train.Replay):
-        def __init__(self, *args):
-            super().__init__(*args)
-            replays.append(self)
+    action_rngs = []
 
     class FirstAction(Exception):
         pass
@@ -563,11 +568,11 @@ def test_replay_draws_and_prefill_actions_are_independent_streams(tmp_path, monk
         action_rngs.append(rng)
         raise FirstAction
 
-    monkeypatch.setattr(train, "Replay", RecordingReplay)
+    replays = record_replays(monkeypatch)
     monkeypatch.setattr(train, "random_actions", stop_at_first_action)
     with pytest.raises(FirstAction):
         train.train(train.parse_config(tiny_args(steps=TINY_STEPS, logdir=tmp_path / "run")))
-    (replay,), (rng,) = replays, action_rngs
+    ((replay, _),), (rng,) = replays, action_rngs
     assert not np.array_equal(rng.integers(0, 2**32, 16), replay._rng.integers(0, 2**32, 16))
 
 
