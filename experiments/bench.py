@@ -26,6 +26,9 @@ Measured (medians after warm-up; compilation is timed apart, as `compile_s`):
                     step, which on a GPU counts far less (13 and 30 % of the world-model update's
                     jaxpr FLOPs on the H100 in float32 and bfloat16, a step without a scan), so
                     the achieved TFLOP/s are those of the jaxpr count
+Before anything is timed, the end-to-end run's logger and Pong env are built once, so that a
+package that training needs and this Python lacks (the TensorBoard writer, ALE) stops the
+bench at once (exit status 1), not after the minutes of the micro-benchmarks.
 Impure (timers, environments, files): nothing here is meant to run under jit.
 """
 
@@ -65,7 +68,7 @@ from twister_jax.config import AgentConfig  # noqa: E402
 from twister_jax.envs import make_env  # noqa: E402
 from twister_jax.envs.base import ActionSpec  # noqa: E402
 from twister_jax.imagine import imagine  # noqa: E402
-from twister_jax.logs import read_jsonl  # noqa: E402
+from twister_jax.logs import Logger, read_jsonl  # noqa: E402
 from twister_jax.train import random_actions, to_env_actions, train  # noqa: E402
 from twister_jax.types import Batch  # noqa: E402
 from twister_jax.world_model import Posterior, world_model_loss  # noqa: E402
@@ -432,6 +435,18 @@ def bench_eval_env(args) -> dict[str, Any]:
     return info
 
 
+def check_training_can_start() -> None:
+    """Builds what `bench_training` needs from outside JAX, the logger and a Pong env, and
+    raises SystemExit naming what failed (a package missing here fails nowhere earlier)."""
+    try:
+        with tempfile.TemporaryDirectory(prefix="bench-check-") as logdir:
+            Logger(logdir).close()
+        make_env("atari:pong", 1, seed=0).close()
+    except Exception as e:
+        raise SystemExit(f"bench.py: the end-to-end training run cannot start: "
+                         f"{type(e).__name__}: {e}") from e
+
+
 def bench_training(agent_cfg: AgentConfig, args) -> dict[str, Any]:
     """Agent steps per second of `train.train` on atari:pong between its first and last metric
     rows (each row is written right after a device sync), so prefill and compilation are out:
@@ -592,6 +607,7 @@ def print_table(result: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(argv)
+    check_training_can_start()
     cache_dir = None
     if not jax.config.jax_compilation_cache_dir:
         # train() builds its own agent: a process-local cache spares it a second compilation.

@@ -64,6 +64,17 @@ def test_bench_quick_writes_its_json(tmp_path):
     assert result["wm_forward_ms"] is None and result["imagine_forward_ms"] is None  # --quick
 
 
+def test_a_package_missing_for_training_stops_the_bench_before_timing(monkeypatch, tmp_path):
+    """The GPU machine's Python once lacked tensorboardX: the end-to-end run failed after the
+    micro-benchmarks' minutes. Now nothing is compiled or timed, and the message names it."""
+    monkeypatch.setitem(sys.modules, "tensorboardX", None)  # `import tensorboardX` now fails
+    monkeypatch.setattr(bench, "bench_learning",
+                        lambda *args: pytest.fail("timed before the check"))
+    with pytest.raises(SystemExit, match="cannot start: ModuleNotFoundError.*tensorboardX"):
+        bench.main(["--preset", "debug", "--quick", "--out", str(tmp_path / "b.json")])
+    assert not (tmp_path / "b.json").exists()
+
+
 def test_projection_of_a_100k_run_by_hand():
     """The atari100k schedule (100k steps, 6,400 of prefill, 9 evaluations of 8 episodes, at
     10k to 90k, and a final one of 100, over 16 envs, 4,000-step episodes) at made-up rates,
