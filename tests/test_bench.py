@@ -65,8 +65,8 @@ def test_bench_quick_writes_its_json(tmp_path):
 
 
 def test_a_package_missing_for_training_stops_the_bench_before_timing(monkeypatch, tmp_path):
-    """The GPU machine's Python once lacked tensorboardX: the end-to-end run failed after the
-    micro-benchmarks' minutes. Now nothing is compiled or timed, and the message names it."""
+    """The GPU machine's Python lacks tensorboardX, and the end-to-end run failed there after
+    the micro-benchmarks' minutes. Now nothing is compiled or timed, and the message names it."""
     monkeypatch.setitem(sys.modules, "tensorboardX", None)  # `import tensorboardX` now fails
     monkeypatch.setattr(bench, "bench_learning",
                         lambda *args: pytest.fail("timed before the check"))
