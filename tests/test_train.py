@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import TEST_OPT_FLAG
@@ -587,3 +588,37 @@ def test_host_seeds_of_a_resumed_run_are_new():
     assert fresh[0] != fresh[1]
     assert states(3, None) == fresh and states(3, 40) == states(3, 40)
     assert len({*fresh, *states(3, 40), *states(3, 80), *states(4, 40)}) == 8
+
+
+@pytest.mark.parametrize("block", [1, 3, 1024])
+def test_key_stream_gives_the_keys_of_fold_in(block):
+    """Counters in order, across block edges, backwards and at the top of the range."""
+    key = jax.random.PRNGKey(7)
+    keys = train.KeyStream(key, block=block)
+    for i in [*range(8), 2000, 5, 4, 2**32 - 1, 0]:
+        np.testing.assert_array_equal(keys(i), np.asarray(jax.random.fold_in(key, i)), str(i))
+    for bad in (-1, 2**32):
+        with pytest.raises(ValueError, match="outside"):
+            keys(bad)
+    with pytest.raises(ValueError, match="at least 1"):
+        train.KeyStream(key, block=0)
+
+
+def test_metric_buffer_fetches_the_means_and_names_the_first_bad_update():
+    buf = train.MetricBuffer()
+    assert buf.fetch() is None
+    for update, (loss, vec) in enumerate([(1.0, [1.0, 2.0]), (2.0, [3.0, 6.0]), (6.0, [2.0, 1.0])],
+                                         start=1):
+        buf.add(update, {"wm/loss": jnp.float32(loss), "z/vec": jnp.asarray(vec)})
+    update, means = buf.fetch()
+    assert update == 3 and means == pytest.approx({"wm/loss": 3.0, "z/vec": 2.5})
+    assert buf.fetch() is None  # emptied
+
+    nan, inf = float("nan"), float("inf")
+    for update, (reward, other) in enumerate([(0.0, 0.0), (nan, 0.0), (0.0, inf)], start=4):
+        buf.add(update, {"wm/reward": jnp.float32(reward), "a/other": jnp.float32(other)})
+    with pytest.raises(train.NonFiniteLoss, match=r"^wm/reward is nan at update 5$"):
+        buf.fetch()
+    buf.add(9, {"wm/reward": jnp.float32(0.0), "a/other": jnp.asarray([0.0, inf])})
+    with pytest.raises(train.NonFiniteLoss, match=r"^a/other is not finite at update 9$"):
+        buf.fetch()

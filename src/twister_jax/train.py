@@ -2,16 +2,19 @@
 
 The host loop (impure: environments, replay, logs, checkpoints) around the jitted steps. Each
 iteration acts in the training envs with the jitted policy step, dispatches the updates the
-train ratio has earned (asynchronously), samples the next batch and steps the envs while the
-device computes. Metrics are fetched from the device every `log_every` updates and at each
-checkpoint only.
+train ratio has earned from a worker thread (the call of a large XLA program returns only once
+most of it has been launched, about as long as it runs), and meanwhile samples the next batch
+and steps the envs. Metrics are fetched from the device every `log_every` updates and at each
+checkpoint only; the PRNG keys of the steps are computed on the device a block at a time.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import contextlib
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -84,6 +87,37 @@ def random_actions(rng: np.random.Generator, n: int, spec) -> np.ndarray:
     return rng.uniform(-1.0, 1.0, (n, spec.dim)).astype(np.float32)
 
 
+@functools.partial(jax.jit, static_argnums=2)
+def _fold_in_block(key: jax.Array, start: jax.Array, size: int) -> jax.Array:
+    """fold_in(key, start + i) for i < size: [size, *key.shape]."""
+    data = start + jnp.arange(size, dtype=jnp.uint32)
+    return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, data)
+
+
+class KeyStream:
+    """`jax.random.fold_in(key, i)` for a loop's counter i, the same keys, held on the host a
+    block of `block` counters at a time: one device program and fetch per block instead of
+    the several small dispatches and transfers of each fold_in call (1 ms a call on an H200,
+    experiments/README.md). A key is a NumPy array, which a jitted step takes as it takes the
+    device key. Counters must be in [0, 2**32); any order is fine (a block starts at the
+    first counter outside the one held)."""
+
+    def __init__(self, key: jax.Array, block: int = 1024):
+        if block < 1:
+            raise ValueError(f"block must be at least 1, got {block}")
+        self.key, self.block = key, block
+        self._start: int | None = None
+        self._keys: np.ndarray | None = None
+
+    def __call__(self, i: int) -> np.ndarray:
+        if not 0 <= i < 2**32:
+            raise ValueError(f"counter {i} is outside [0, 2**32)")
+        if self._start is None or not 0 <= i - self._start < self.block:
+            self._keys = np.asarray(_fold_in_block(self.key, np.uint32(i), self.block))
+            self._start = i  # counters past 2**32 - 1 wrap in the block, and are never asked
+        return self._keys[i - self._start]
+
+
 def evaluate(agent: Agent, state: TrainState, env: VecEnv, episodes: int, key: jax.Array,
              record: bool = False) -> tuple[list[float], np.ndarray | None]:
     """Greedy episodes over the env's parallel sub-envs: each runs ceil(episodes / N) of them.
@@ -97,11 +131,12 @@ def evaluate(agent: Agent, state: TrainState, env: VecEnv, episodes: int, key: j
     ret = np.zeros(n)
     frames: list[np.ndarray] = []
     pstate = agent.initial_policy_state(n)
+    keys = KeyStream(key)
     ts = env.reset()
     step = 0
     while min(len(r) for r in results) < quota:
         action, pstate = agent.policy_step(state.wm_params, state.actor_params, pstate, ts.obs,
-                                           ts.is_first, jax.random.fold_in(key, step), True)
+                                           ts.is_first, keys(step), True)
         if record and not results[0]:
             frames.append(ts.obs[0])
         ts = env.step(to_env_actions(np.asarray(action), agent.discrete))
@@ -130,30 +165,54 @@ def score_entry(env_name: str, returns: list[float]) -> dict[str, float]:
 # The training loop.
 
 
+@jax.jit
+def _pack_metrics(metrics: dict[str, jax.Array]) -> jax.Array:
+    """Every metric raveled into one float32 vector, in sorted key order."""
+    return jnp.concatenate([jnp.ravel(v).astype(jnp.float32)
+                            for _, v in sorted(metrics.items())])
+
+
 class MetricBuffer:
-    """Device metrics of recent updates, fetched together (one host sync per fetch)."""
+    """Device metrics of recent updates, fetched together (one host sync per fetch). Each
+    update's metrics are packed on the device into one float32 vector as they are added, so a
+    fetch copies one array per update rather than one per metric (250 updates of 33 metrics
+    took 0.84 s on an H200, 3.4 ms per agent step; experiments/README.md)."""
 
     def __init__(self):
-        self.items: list[tuple[int, dict]] = []
+        self.items: list[tuple[int, tuple, jax.Array]] = []
 
     def add(self, update: int, metrics: dict) -> None:
         """update: the number of updates done, this one included (1 for the first)."""
-        self.items.append((update, metrics))
+        layout = tuple((k, tuple(np.shape(v))) for k, v in sorted(metrics.items()))
+        self.items.append((update, layout, _pack_metrics(metrics)))
 
     def fetch(self) -> tuple[int, dict[str, float]] | None:
         """Mean of the buffered updates; raises NonFiniteLoss naming the first bad update."""
         if not self.items:
             return None
-        items, self.items = jax.device_get(self.items), []
-        for update, metrics in items:
+        items, self.items = self.items, []
+        vectors = jax.device_get([vector for _, _, vector in items])
+        unpacked = [(update, unpack(layout, vector))
+                    for (update, layout, _), vector in zip(items, vectors, strict=True)]
+        for update, metrics in unpacked:
             for name in LOSS_KEYS:
                 if name in metrics and not np.isfinite(metrics[name]):
                     raise NonFiniteLoss(f"{name} is {metrics[name]} at update {update}")
             bad = [k for k, v in metrics.items() if not np.all(np.isfinite(v))]
             if bad:
                 raise NonFiniteLoss(f"{bad[0]} is not finite at update {update}")
-        keys = items[-1][1].keys()
-        return items[-1][0], {k: float(np.mean([m[k] for _, m in items])) for k in keys}
+        keys = unpacked[-1][1].keys()
+        return unpacked[-1][0], {k: float(np.mean([m[k] for _, m in unpacked])) for k in keys}
+
+
+def unpack(layout: tuple, vector: np.ndarray) -> dict[str, np.ndarray]:
+    """The metrics of one `_pack_metrics` vector, by their (name, shape) layout."""
+    out, offset = {}, 0
+    for name, shape in layout:
+        size = math.prod(shape)
+        out[name] = vector[offset:offset + size].reshape(shape)
+        offset += size
+    return out
 
 
 def run_seed(seed: int, resume_step: int | None) -> int:
@@ -281,13 +340,30 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
         now = max(time.time() - start_time, 1e-6)
         return now, start_elapsed + now
 
+    # The train step runs in this worker thread: its call returns only once most of the
+    # program has been launched, so the loop samples the next batch and steps the envs
+    # meanwhile. One step is in flight at most; `settle` waits for it before anything uses the
+    # state (acting, the next update, logging, evaluating, saving).
+    worker = stack.enter_context(concurrent.futures.ThreadPoolExecutor(
+        1, thread_name_prefix="train-step"))
+    in_flight: concurrent.futures.Future | None = None
+    train_keys, act_keys = KeyStream(key_train), KeyStream(key_act)
+
+    def settle():
+        nonlocal state, in_flight
+        if in_flight is not None:
+            future, in_flight = in_flight, None
+            state, metrics = future.result()
+            metrics_buf.add(counters["updates"], metrics)
+
     def save_checkpoint():
-        flush()
+        flush()  # settles the step in flight
         counters["elapsed_s"] = elapsed()[1]
         meta = {"counters": counters, "host_rng": numpy_rng_state(host_rng)}
         ckpt.save(counters["agent_steps"], state, meta, replay if cfg.save_replay else None)
 
     def flush(step: int | None = None):
+        settle()
         fetched = metrics_buf.fetch()
         if fetched:
             update, values = fetched
@@ -299,6 +375,7 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
             bar.set_postfix(loss=f"{values['wm/loss']:.1f}", refresh=False)
 
     def run_eval(final: bool):
+        settle()
         episodes = cfg.final_eval_episodes if final else cfg.eval_episodes
         key = jax.random.fold_in(key_eval, counters["agent_steps"])
         returns, frames = evaluate(agent, state, eval_env, episodes, key, record=cfg.video)
@@ -322,9 +399,10 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
                     dynamic_ncols=True, mininterval=2.0, smoothing=0.05, file=sys.stdout)
     try:
         while counters["agent_steps"] < cfg.steps:
-            key = jax.random.fold_in(key_act, counters["agent_steps"])
+            settle()
             action, pstate = agent.policy_step(state.wm_params, state.actor_params, pstate,
-                                               ts.obs, ts.is_first, key, False)
+                                               ts.obs, ts.is_first,
+                                               act_keys(counters["agent_steps"]), False)
             if len(replay) < prefill:
                 # Execute and store a random action, and condition the model on that same action.
                 action = random_actions(host_rng, cfg.num_envs, spec)
@@ -336,12 +414,12 @@ def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> dict[str, Any]:
             if len(replay) >= prefill:
                 counters["update_credit"] += cfg.updates_per_step * cfg.num_envs
                 while counters["update_credit"] >= 1.0:
+                    settle()
                     if next_batch is None:
                         next_batch = to_device(replay.sample(cfg.agent.batch_size))
-                    key = jax.random.fold_in(key_train, counters["updates"])
-                    state, metrics = agent.train_step(state, next_batch, key)
+                    in_flight = worker.submit(agent.train_step, state, next_batch,
+                                              train_keys(counters["updates"]))
                     counters["updates"] += 1
-                    metrics_buf.add(counters["updates"], metrics)
                     counters["update_credit"] -= 1.0
                     next_batch = to_device(replay.sample(cfg.agent.batch_size))
                     if counters["updates"] % cfg.log_every == 0:
