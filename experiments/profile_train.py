@@ -13,9 +13,11 @@ are timed: the first with the timers alone (`untraced`), the second also under
 milliseconds per agent step in each phase (what is left is `other`: the loop's own Python,
 the logger, the progress bar); the traced one also the device's busy time per agent step (the
 union of its kernels' intervals), its kernel time by XLA module and its longest idle gaps
-with the modules on either side. `policy_wait` is where the host waits for the device: the
-policy step is dispatched behind the train step dispatched before it, and its action is read
-at once (the wrapper blocks on it, as the loop's `np.asarray` would).
+with the modules on either side. The host waits for the device in `train_dispatch` (the call
+of the train step returns once most of its program is launched), `train_wait` (where the loop
+dispatches it from a worker thread: the wait for that call; `train_dispatch` is then timed on
+the worker, beside the loop's phases) and `policy_wait` (the policy step's action, read at
+once: the wrapper blocks on it, as the loop's `np.asarray` would).
 Impure (timers, profiler files, an environment): nothing here is meant to run under jit.
 """
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import concurrent.futures
 import contextlib
 import dataclasses
 import datetime
@@ -32,6 +35,7 @@ import pathlib
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from typing import Any
 
@@ -43,9 +47,11 @@ import profile_step  # noqa: E402
 from twister_jax import config as configs  # noqa: E402
 from twister_jax import train as train_module  # noqa: E402
 
-# The timed calls of the loop, by the name of their phase.
-PHASES = ("policy_dispatch", "policy_wait", "train_dispatch", "sample", "to_device",
-          "replay_add", "env_step", "fold_in", "metrics_fetch")
+# The timed calls of the loop, by the name of their phase. `keys` is the steps' PRNG keys
+# (`train.KeyStream`, or `jax.random.fold_in` where the loop calls it each step); `train_wait`
+# the loop's wait for a train step dispatched from a worker thread (a Future's result).
+PHASES = ("policy_dispatch", "policy_wait", "train_dispatch", "train_wait", "sample",
+          "to_device", "replay_add", "env_step", "keys", "metrics_fetch")
 GAP_MIN_US = 50.0  # device idle gaps at least this long are listed
 
 
@@ -80,7 +86,9 @@ class Timers:
         self.agent_steps = 0
         self.current: collections.Counter | None = None
         self.windows: dict[str, dict[str, Any]] = {}
+        self.off_main: set[str] = set()  # phases timed on another thread than the loop's
         self._start = (0.0, 0)
+        self._lock = threading.Lock()
 
     def wrap(self, phase: str, fn):
         def timed(*args, **kwargs):
@@ -88,15 +96,19 @@ class Timers:
             try:
                 return fn(*args, **kwargs)
             finally:
-                if self.current is not None:
-                    self.current[phase] += time.perf_counter() - start
+                with self._lock:
+                    if self.current is not None:
+                        self.current[phase] += time.perf_counter() - start
+                        if threading.current_thread() is not threading.main_thread():
+                            self.off_main.add(phase)
         return timed
 
     def _close(self, name: str) -> None:
         wall = time.perf_counter() - self._start[0]
         steps = self.agent_steps - self._start[1]
         self.windows[name] = {"iterations": self.window, "agent_steps": steps, "wall_s": wall,
-                              "phases_s": dict(self.current)}
+                              "phases_s": dict(self.current),
+                              "phases_off_main_thread": sorted(self.off_main)}
 
     def before_update(self) -> None:
         """Called as each `train_step` call starts: opens and closes the windows."""
@@ -110,7 +122,8 @@ class Timers:
         if n in (s, s + w):
             if n == s + w:
                 jax.profiler.start_trace(self.trace_dir)
-            self.current = collections.Counter()
+            with self._lock:
+                self.current, self.off_main = collections.Counter(), set()
             self._start = (time.perf_counter(), self.agent_steps)
         self.updates += 1
 
@@ -169,7 +182,12 @@ def instrumented(timers: Timers):
     patch(train_module, "to_device", timers.wrap("to_device", train_module.to_device))
     patch(train_module.MetricBuffer, "fetch",
           timers.wrap("metrics_fetch", train_module.MetricBuffer.fetch))
-    patch(jax.random, "fold_in", timers.wrap("fold_in", jax.random.fold_in))
+    patch(jax.random, "fold_in", timers.wrap("keys", jax.random.fold_in))
+    if hasattr(train_module, "KeyStream"):
+        patch(train_module.KeyStream, "__call__",
+              timers.wrap("keys", train_module.KeyStream.__call__))
+    patch(concurrent.futures.Future, "result",
+          timers.wrap("train_wait", concurrent.futures.Future.result))
     try:
         yield
     finally:
@@ -178,10 +196,13 @@ def instrumented(timers: Timers):
 
 
 def per_step_ms(window: dict[str, Any]) -> dict[str, float]:
-    """A window's host milliseconds per agent step, by phase, with `other` and `wall`."""
+    """A window's host milliseconds per agent step, by phase, with `other` (the loop thread's
+    time outside its timed phases: those timed on another thread overlap it) and `wall`."""
     steps = window["agent_steps"]
     out = {p: 1e3 * window["phases_s"].get(p, 0.0) / steps for p in PHASES}
-    out["other"] = 1e3 * window["wall_s"] / steps - sum(out.values())
+    off = set(window.get("phases_off_main_thread", ()))
+    out["other"] = (1e3 * window["wall_s"] / steps
+                    - sum(v for p, v in out.items() if p not in off))
     out["wall"] = 1e3 * window["wall_s"] / steps
     return {k: round(v, 4) for k, v in out.items()}
 
