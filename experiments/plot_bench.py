@@ -1,4 +1,5 @@
-"""One grouped bar chart of the step times in `bench.py` or `profile_step.py` JSON files.
+"""One grouped bar chart of the step times in `bench.py`, `profile_step.py` or `profile_loop.py`
+JSON files.
 
     python experiments/plot_bench.py experiments/results/a.json experiments/results/b.json \
         --out experiments/results/bench.png
@@ -7,7 +8,9 @@ One bar per JSON file, one group of bars per timing. For `bench.py` files: the t
 world-model and actor-critic parts, the two forward passes and one env's policy step, each bar
 labelled by its dtype. For `profile_step.py` files (as `ab_profile.py` writes them, one per
 variant): the untimed and traced step, the device's busy and idle time and the kernel time by
-kind, each bar labelled by its file name (the variant). All files must be of one kind. The title
+kind, each bar labelled by its file name (the variant). For `profile_loop.py` files: the
+untraced window's host milliseconds per agent step, in all and by phase, each bar labelled by its
+file name. All files must be of one kind. The title
 names the device(s) of the files. Needs matplotlib (the `plot` extra: `pip install -e '.[plot]'`;
 Agg backend), imported in `main` so that nothing else in the repository depends on it.
 """
@@ -38,15 +41,32 @@ PROFILE_TIMINGS = (
       for kind in ("matmul", "convolution", "copy", "other")),
 )
 
+LOOP_OLD_NAMES = {"keys": "fold_in"}  # the phase's name in files of 2026-12-21 19:15 UTC
 
-def is_profile(result: dict[str, Any]) -> bool:
-    """A `profile_step.py` result (it has per-kind kernel times), not a `bench.py` one."""
-    return "by_kind" in result
+
+def loop_phase(result: dict[str, Any], phase: str) -> float | None:
+    window = result["host_ms_per_step"]["untraced"]
+    return window.get(phase, window.get(LOOP_OLD_NAMES.get(phase, phase)))
+
+
+LOOP_TIMINGS = tuple(
+    (phase.replace("_", " "), lambda r, phase=phase: loop_phase(r, phase))
+    for phase in ("wall", "train_dispatch", "train_wait", "policy_dispatch", "policy_wait",
+                  "sample", "to_device", "env_step", "keys", "metrics_fetch", "other"))
+
+
+def kind(result: dict[str, Any]) -> str:
+    """"loop" for a `profile_loop.py` result (host phases per agent step), "profile" for a
+    `profile_step.py` one (per-kind kernel times), else "bench"."""
+    if "host_ms_per_step" in result:
+        return "loop"
+    return "profile" if "by_kind" in result else "bench"
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("results", nargs="+", help="bench.py or profile_step.py JSON files")
+    p.add_argument("results", nargs="+",
+                   help="bench.py, profile_step.py or profile_loop.py JSON files")
     p.add_argument("--out", default="bench.png", help="PNG path (default bench.png)")
     return p.parse_args(argv)
 
@@ -54,7 +74,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 def label(result: dict[str, Any], path: pathlib.Path, labels: list[str]) -> str:
     """A profile's file name; a benchmark's dtype, with the file name added when two files share
     one."""
-    if is_profile(result):
+    if kind(result) != "bench":
         return path.stem
     name = str(result.get("dtype") or path.stem)
     return name if name not in labels else f"{name} ({path.stem})"
@@ -69,12 +89,13 @@ def main(argv: list[str] | None = None) -> int:
 
     paths = [pathlib.Path(p) for p in args.results]
     results = [json.loads(p.read_text()) for p in paths]
-    profiles = {is_profile(r) for r in results}
-    if len(profiles) > 1:
-        print("give either bench.py or profile_step.py JSON files, not both", file=sys.stderr)
+    kinds = {kind(r) for r in results}
+    if len(kinds) > 1:
+        print("give JSON files of one script: bench.py, profile_step.py or profile_loop.py",
+              file=sys.stderr)
         return 2
-    profile = profiles.pop()
-    timings = PROFILE_TIMINGS if profile else TIMINGS
+    which = kinds.pop()
+    timings = {"bench": TIMINGS, "profile": PROFILE_TIMINGS, "loop": LOOP_TIMINGS}[which]
     labels: list[str] = []
     for result, path in zip(results, paths, strict=True):
         labels.append(label(result, path, labels))
@@ -95,7 +116,11 @@ def main(argv: list[str] | None = None) -> int:
                         fontsize=7)
     ax.set_xticks(list(range(len(timings))))
     ax.set_xticklabels([name for name, _ in timings], rotation=15)
-    if profile:
+    if which == "loop":
+        ax.set_ylabel("host ms per agent step (untraced window)")
+        ax.set_title("profile_loop.py: the training loop on " + ", ".join(devices))
+        ax.legend(title="run")
+    elif which == "profile":
         parts = sorted({f"{r.get('part')} step, {r.get('dtype')}" for r in results})
         ax.set_ylabel("ms per step (step: median; the rest: traced)")
         ax.set_title(f"profile_step.py ({'; '.join(parts)}) on " + ", ".join(devices))

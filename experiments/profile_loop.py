@@ -1,8 +1,8 @@
 """Where the wall time of an end-to-end training step goes: the host loop's phases and the
 device's busy time per agent step, as one JSON file.
 
-    python experiments/profile_train.py --dtype bfloat16 --out /tmp/profile-train.json
-    python experiments/profile_train.py --preset debug --skip 4 --window 8   # a CPU smoke run
+    python experiments/profile_loop.py --dtype bfloat16 --out /tmp/profile-loop.json
+    python experiments/profile_loop.py --preset debug --skip 4 --window 8   # a CPU smoke run
 
 `train.train` runs on atari:pong as `bench.py`'s end-to-end measure runs it (a prefill of one
 window, then one update per agent step), with the loop's calls wrapped in timers (`PHASES`).
@@ -255,7 +255,7 @@ def run_config(args) -> configs.TrainConfig:
     base = configs.atari100k() if args.preset == "paper" else configs.debug("atari:pong")
     prefill = agent_cfg.seq_len
     total = prefill + args.skip + 2 * args.window + 2  # the last window closes on an update
-    logdir = tempfile.mkdtemp(prefix="profile-train-")
+    logdir = tempfile.mkdtemp(prefix="profile-loop-")
     return dataclasses.replace(
         base, env="atari:pong", agent=agent_cfg, steps=total, prefill=prefill, seed=args.seed,
         logdir=logdir, replay_capacity=total + agent_cfg.seq_len, eval_every=0, video=False,
@@ -268,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({jax.default_backend()})", flush=True)
     cfg = run_config(args)
-    trace_dir = tempfile.mkdtemp(prefix="profile-train-trace-")
+    trace_dir = tempfile.mkdtemp(prefix="profile-loop-trace-")
     timers = Timers(args.skip, args.window, trace_dir)
     start = time.perf_counter()
     try:
