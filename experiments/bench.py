@@ -551,9 +551,12 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
 
 
 def git_commit() -> dict[str, Any]:
-    """The checkout's short commit and whether it has uncommitted changes. Outside a git
-    checkout (a copy of the tree on another machine) the commit is $BENCH_COMMIT, as given by
-    whoever copied it, and `dirty` is None."""
+    """The checkout's short commit and whether it has uncommitted changes; $BENCH_COMMIT when
+    set, as given by whoever copied the tree to another machine (`dirty` is then None): such a
+    copy may have no `.git`, or one of an older commit (the GPU machine's copy of 2026-12-21
+    evening reported the session's first commit, and "dirty", for every later tree)."""
+    if os.environ.get("BENCH_COMMIT"):
+        return {"commit": os.environ["BENCH_COMMIT"], "dirty": None}
     git = ["git", "--no-optional-locks", "-C", str(ROOT)]
     try:
         commit = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -561,7 +564,7 @@ def git_commit() -> dict[str, Any]:
         status = subprocess.run([*git, "status", "--porcelain"], capture_output=True,
                                 text=True, check=True, timeout=30).stdout
     except (OSError, subprocess.SubprocessError):
-        return {"commit": os.environ.get("BENCH_COMMIT"), "dirty": None}
+        return {"commit": None, "dirty": None}
     return {"commit": commit, "dirty": bool(status.strip())}
 
 

@@ -102,3 +102,12 @@ def test_counts_below_one_are_refused_before_any_compile(flag, capsys):
     with pytest.raises(SystemExit) as info:
         bench.parse_args([flag, "0"])
     assert info.value.code == 2 and f"{flag} must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_bench_commit_names_the_commit_of_a_copied_tree(monkeypatch):
+    """$BENCH_COMMIT wins over the copy's own `.git`, which may be of an older commit."""
+    monkeypatch.setenv("BENCH_COMMIT", "abc1234")
+    assert bench.git_commit() == {"commit": "abc1234", "dirty": None}
+    monkeypatch.delenv("BENCH_COMMIT")
+    found = bench.git_commit()
+    assert found["commit"] != "abc1234" and set(found) == {"commit", "dirty"}
