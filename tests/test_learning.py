@@ -22,7 +22,7 @@ from twister_jax.world_model import shift_right
 
 
 @pytest.mark.xdist_group("wm-steps")  # with test_precision.py: one float32 step between them
-@pytest.mark.slow(seconds=90)
+@pytest.mark.slow(seconds=60)
 def test_world_model_loss_halves_on_a_fixed_batch():
     """60 debug-size updates on one batch of 4 x 8 moving-dot frames (the debug preset's): the
     loss falls to about a fifth by then."""
@@ -78,7 +78,7 @@ def cpc_accuracy_after_training(cpc_actions: bool, steps: int = 1200) -> np.ndar
     return result
 
 
-@pytest.mark.slow(seconds=55)
+@pytest.mark.slow(seconds=100)
 def test_ac_cpc_uses_the_future_actions():
     """After 5 random moves the dot can be anywhere in reach; given the actions it is known."""
     with_actions = cpc_accuracy_after_training(True)

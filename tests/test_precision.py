@@ -34,7 +34,7 @@ def loss_curve(dtype: str, steps: int = 10) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.xdist_group("wm-steps")  # with test_learning.py: one float32 step between them
-@pytest.mark.slow(seconds=70)
+@pytest.mark.slow(seconds=55)
 def test_bfloat16_losses_track_float32():
     f32, bf16 = loss_curve("float32"), loss_curve("bfloat16")
     far = {k: (f32[k], bf16[k]) for k in TERMS

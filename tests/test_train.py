@@ -333,7 +333,7 @@ def writing(ckpt_dir: Path) -> bool:
 
 
 @CATCH_RUNS
-@pytest.mark.slow(seconds=45)
+@pytest.mark.slow(seconds=125)
 def test_resume_after_sigkill(tmp_path, session_compilation_cache):
     """Killed after its first checkpoint (mid-write of the next one when the poll catches it),
     the same command resumes from the last complete checkpoint and finishes the budget."""
