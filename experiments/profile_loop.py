@@ -30,7 +30,6 @@ import contextlib
 import dataclasses
 import datetime
 import glob
-import json
 import pathlib
 import shutil
 import sys
@@ -87,6 +86,7 @@ class Timers:
         self.current: collections.Counter | None = None
         self.windows: dict[str, dict[str, Any]] = {}
         self.off_main: set[str] = set()  # phases timed on another thread than the loop's
+        self.env_timed = False  # whether the training env (the first one made) is wrapped
         self._start = (0.0, 0)
         self._lock = threading.Lock()
 
@@ -161,8 +161,8 @@ def instrumented(timers: Timers):
 
     def timed_env(*args, **kwargs):
         env = make_env(*args, **kwargs)
-        if timers.agent_steps == 0 and not hasattr(timers, "env"):  # the training env, first
-            timers.env = env
+        if not timers.env_timed:  # the training env, made before the evaluation one
+            timers.env_timed = True
             step = timers.wrap("env_step", env.step)
 
             def env_step(actions):
@@ -316,10 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"warning: {dev['error']}", file=sys.stderr)
     if args.out:
-        out = pathlib.Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"wrote {out}")
+        profile_step.write_json(result, args.out)
     return 0
 
 

@@ -1,0 +1,46 @@
+"""The bookkeeping of experiments/profile_loop.py: its windows and per-step phases, driven by
+hand (no training run, no device)."""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+
+import profile_loop  # noqa: E402
+
+
+def test_windows_hold_whole_iterations_and_the_traced_one_is_traced(tmp_path, monkeypatch):
+    traces = []
+    monkeypatch.setattr(profile_loop.jax.profiler, "start_trace", lambda d: traces.append(d))
+    monkeypatch.setattr(profile_loop.jax.profiler, "stop_trace", lambda: traces.append("stop"))
+    timers = profile_loop.Timers(skip=2, window=3, trace_dir=str(tmp_path))
+    sample = timers.wrap("sample", lambda: None)
+    for update in range(2 + 2 * 3 + 1):
+        timers.before_update()
+        sample()  # one timed call per iteration, in a window from the 3rd update on
+        timers.agent_steps += 2  # two envs
+        if update == 1:
+            assert timers.windows == {} and timers.current is None
+    assert traces == [str(tmp_path), "stop"]
+    assert set(timers.windows) == {"untraced", "traced"}
+    for window in timers.windows.values():
+        assert window["iterations"] == 3 and window["agent_steps"] == 6
+        assert set(window["phases_s"]) == {"sample"}
+        assert window["phases_off_main_thread"] == []
+
+
+def test_per_step_ms_leaves_phases_of_another_thread_out_of_other():
+    window = {"agent_steps": 4, "wall_s": 0.1,
+              "phases_s": {"train_dispatch": 0.08, "train_wait": 0.05, "sample": 0.02},
+              "phases_off_main_thread": ["train_dispatch"]}
+    ms = profile_loop.per_step_ms(window)
+    assert ms["wall"] == pytest.approx(25.0) and ms["train_dispatch"] == pytest.approx(20.0)
+    assert ms["other"] == pytest.approx(25.0 - 12.5 - 5.0)  # train_wait and sample only
+    assert ms["keys"] == 0.0  # a phase not timed
+    serial = dict(window, phases_off_main_thread=[])
+    assert profile_loop.per_step_ms(serial)["other"] == pytest.approx(25.0 - 37.5)
