@@ -447,23 +447,40 @@ def check_training_can_start() -> None:
                          f"{type(e).__name__}: {e}") from e
 
 
+def pong_preset(preset: str) -> configs.TrainConfig:
+    """The training schedule of `--preset` on atari:pong: atari100k's (paper) or debug's."""
+    return configs.atari100k() if preset == "paper" else configs.debug("atari:pong")
+
+
+def pong_training_config(agent_cfg: AgentConfig, preset: str, prefill: int, steps: int,
+                         seed: int, log_every: int | None = None) -> configs.TrainConfig:
+    """A timed training run on atari:pong: the atari100k schedule (`--preset paper`) or the
+    debug one, with this agent, `steps` agent steps of which `prefill` random, in a fresh
+    temporary logdir, and nothing but one final episode besides training (no periodic
+    evaluation, video, checkpoint before the end or saved replay). log_every: the preset's
+    unless given."""
+    base = pong_preset(preset)
+    return dataclasses.replace(
+        base, env="atari:pong", agent=agent_cfg, steps=steps, prefill=prefill, seed=seed,
+        logdir=tempfile.mkdtemp(prefix="bench-train-"), replay_capacity=steps + agent_cfg.seq_len,
+        eval_every=0, video=False, checkpoint_every=10**12, save_replay=False,
+        final_eval_episodes=1, eval_envs=1,
+        log_every=base.log_every if log_every is None else log_every)
+
+
 def bench_training(agent_cfg: AgentConfig, args) -> dict[str, Any]:
     """Agent steps per second of `train.train` on atari:pong between its first and last metric
     rows (each row is written right after a device sync), so prefill and compilation are out:
     the difference of their steps over that of their `elapsed_s`."""
-    base = configs.atari100k() if args.preset == "paper" else configs.debug("atari:pong")
+    base = pong_preset(args.preset)
     prefill = base.prefill if args.e2e_prefill is None else args.e2e_prefill
     if args.quick and args.e2e_prefill is None:
         prefill = agent_cfg.seq_len
     prefill = max(prefill, agent_cfg.seq_len)
-    total = prefill + args.e2e_steps
     updates = args.e2e_steps * base.updates_per_step
-    logdir = tempfile.mkdtemp(prefix="bench-train-")
-    cfg = dataclasses.replace(
-        base, env="atari:pong", agent=agent_cfg, steps=total, prefill=prefill, seed=args.seed,
-        logdir=logdir, replay_capacity=total + agent_cfg.seq_len, eval_every=0, video=False,
-        checkpoint_every=10**12, save_replay=False, final_eval_episodes=1, eval_envs=1,
-        log_every=max(1, min(base.log_every, int(updates) // 8)))
+    cfg = pong_training_config(agent_cfg, args.preset, prefill, prefill + args.e2e_steps,
+                               args.seed, log_every=max(1, min(base.log_every, int(updates) // 8)))
+    logdir = cfg.logdir
     info: dict[str, Any] = {
         "env": cfg.env, "train_preset": cfg.preset, "prefill": prefill,
         "steps_after_prefill": args.e2e_steps, "updates_per_step": cfg.updates_per_step,

@@ -27,7 +27,6 @@ import argparse
 import collections
 import concurrent.futures
 import contextlib
-import dataclasses
 import datetime
 import glob
 import pathlib
@@ -213,17 +212,11 @@ def device_summary(xspace_path: str, agent_steps: int, gaps: int) -> dict[str, A
     from jax.profiler import ProfileData
 
     events = []
-    for plane in ProfileData.from_file(xspace_path).planes:
-        if not plane.name.startswith("/device:"):
-            continue
-        for line in plane.lines:
-            if line.name.startswith(profile_step.SKIP_LINES):
-                continue
-            for ev in line.events:
-                stats = dict(ev.stats)
-                module = str(stats.get("hlo_module", "") or f"({line.name}: {ev.name[:40]})")
-                events.append({"module": module, "start_ns": ev.start_ns,
-                               "duration_ns": ev.duration_ns, "kernel": ev.name})
+    for _, line, ev, stats in profile_step.trace_events(ProfileData.from_file(xspace_path),
+                                                        "/device:"):
+        module = str(stats.get("hlo_module", "") or f"({line.name}: {ev.name[:40]})")
+        events.append({"module": module, "start_ns": ev.start_ns,
+                       "duration_ns": ev.duration_ns, "kernel": ev.name})
     if not events:
         return {"error": "no device events in the trace"}
     kernel_ms = collections.Counter()
@@ -252,15 +245,9 @@ def device_summary(xspace_path: str, agent_steps: int, gaps: int) -> dict[str, A
 
 def run_config(args) -> configs.TrainConfig:
     agent_cfg = bench.agent_config(args.preset, args.dtype, args.unroll)
-    base = configs.atari100k() if args.preset == "paper" else configs.debug("atari:pong")
     prefill = agent_cfg.seq_len
     total = prefill + args.skip + 2 * args.window + 2  # the last window closes on an update
-    logdir = tempfile.mkdtemp(prefix="profile-loop-")
-    return dataclasses.replace(
-        base, env="atari:pong", agent=agent_cfg, steps=total, prefill=prefill, seed=args.seed,
-        logdir=logdir, replay_capacity=total + agent_cfg.seq_len, eval_every=0, video=False,
-        checkpoint_every=10**12, save_replay=False, final_eval_episodes=1, eval_envs=1,
-        num_envs=1, updates_per_step=1.0)
+    return bench.pong_training_config(agent_cfg, args.preset, prefill, total, args.seed)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -201,28 +201,35 @@ def kind(kernel: str) -> str:
     return "other"
 
 
+def trace_events(data, plane_prefix: str):
+    """(plane, line, event, its stats as a dict) of every event on the lines of the planes
+    whose name starts with `plane_prefix` in a `jax.profiler.ProfileData`, less the summary
+    lines (`SKIP_LINES`)."""
+    for plane in data.planes:
+        if not plane.name.startswith(plane_prefix):
+            continue
+        for line in plane.lines:
+            if line.name.startswith(SKIP_LINES):
+                continue
+            for ev in line.events:
+                yield plane, line, ev, dict(ev.stats)
+
+
 def device_events(xspace_path: str, module_substring: str) -> list[dict[str, Any]]:
     """Events of the device planes (the host's XLA threads on a CPU) that name an HLO
     instruction of a module whose name contains `module_substring`."""
     from jax.profiler import ProfileData
 
     data = ProfileData.from_file(xspace_path)
-    planes = [p for p in data.planes if p.name.startswith("/device:")]
-    if not planes:
-        planes = [p for p in data.planes if p.name.startswith("/host:CPU")]
+    on_device = any(p.name.startswith("/device:") for p in data.planes)
     events = []
-    for plane in planes:
-        for line in plane.lines:
-            if line.name.startswith(SKIP_LINES):
-                continue
-            for ev in line.events:
-                stats = dict(ev.stats)
-                op, module = stats.get("hlo_op"), str(stats.get("hlo_module", ""))
-                if not op or module_substring not in module:
-                    continue
-                events.append({"kernel": ev.name, "op": str(op), "start_ns": ev.start_ns,
-                               "duration_ns": ev.duration_ns, "line": line.name,
-                               "plane": plane.name})
+    for plane, line, ev, stats in trace_events(data, "/device:" if on_device else "/host:CPU"):
+        op, module = stats.get("hlo_op"), str(stats.get("hlo_module", ""))
+        if not op or module_substring not in module:
+            continue
+        events.append({"kernel": ev.name, "op": str(op), "start_ns": ev.start_ns,
+                       "duration_ns": ev.duration_ns, "line": line.name,
+                       "plane": plane.name})
     return events
 
 
