@@ -14,7 +14,7 @@ import pytest
 from twister_jax.agent import make_agent
 from twister_jax.config import debug_agent
 from twister_jax.envs.base import ActionSpec
-from twister_jax.imagine import start_caches, state
+from twister_jax.imagine import start_caches
 from twister_jax.networks import WorldModel
 from twister_jax.networks.tssm import RelativeAttention, sinusoid_encoding, window_mask
 from twister_jax.world_model import Posterior, shift_right
@@ -163,23 +163,3 @@ def test_imagination_starts_continue_the_window(model):
     np.testing.assert_array_equal(np.asarray(cache.valid[0]), slots == c.context - 1)
     np.testing.assert_array_equal(np.asarray(cache.valid[6]), slots >= c.context - 2)
     np.testing.assert_array_equal(np.asarray(cache.valid[T + 12]), slots >= c.context - 1)
-
-
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
-def test_imagined_states_are_exact_in_the_compute_dtype(dtype):
-    """`state` keeps [z, h] in h's dtype: in bfloat16 the heads see the same inputs, and so give
-    the same outputs, as from the float32 concatenation they cast."""
-    config = debug_agent()
-    config = dataclasses.replace(config, model=dataclasses.replace(
-        config.model, compute_dtype=jnp.dtype(dtype).name))
-    agent = make_agent(config, ActionSpec(True, A))
-    params = agent.init(jax.random.PRNGKey(0)).actor_params
-    c = config.model
-    z, _ = tokens(3, 4, 6, c.latent_dim, c.num_classes)
-    h = jax.random.normal(jax.random.PRNGKey(1), (4, 6, c.width)).astype(dtype)
-    s = state(z, h)
-    assert s.dtype == dtype and s.shape == (4, 6, c.feat_dim)
-    wide = jnp.concatenate([z, h.astype(jnp.float32)], axis=-1)
-    np.testing.assert_array_equal(np.asarray(s, np.float32), np.asarray(wide))
-    actor = lambda feat: agent.networks.actor.apply({"params": params}, feat)
-    np.testing.assert_array_equal(np.asarray(actor(s)), np.asarray(actor(wide)))

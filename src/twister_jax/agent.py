@@ -21,7 +21,7 @@ from twister_jax import dists
 from twister_jax.actor_critic import actor_critic_loss
 from twister_jax.config import AgentConfig
 from twister_jax.envs.base import ActionSpec
-from twister_jax.imagine import imagine, open_loop_predict, state
+from twister_jax.imagine import imagine, open_loop_predict
 from twister_jax.networks import Networks, WorldModel, init_params, make_networks, preprocess_action
 from twister_jax.types import Batch, KVCache, PolicyState
 from twister_jax.world_model import flat, world_model_loss
@@ -152,7 +152,8 @@ class Agent:
         h, cache = apply(WorldModel.step, pstate.z, pstate.action, is_first, pstate.cache)
         z = flat(dists.sample_onehot(key_post, apply(WorldModel.encode, obs),
                                      straight_through=False))
-        out = self.networks.actor.apply({"params": actor_params}, state(z, h))
+        feat = jnp.concatenate([z, h.astype(z.dtype)], axis=-1)
+        out = self.networks.actor.apply({"params": actor_params}, feat)
         if greedy:
             action = dists.policy_mode(out, self.discrete)
         else:

@@ -23,7 +23,7 @@ from twister_jax.world_model import Posterior, flat
 class Trajectory(NamedTuple):
     """Imagined trajectories, time-major: index 0 is the start state."""
 
-    feat: jnp.ndarray  # (H+1, N, F) model states s_0..s_H, in the compute dtype (see `state`)
+    feat: jnp.ndarray  # (H+1, N, F) model states s_0..s_H
     action: jnp.ndarray  # (H, N, A) a_0..a_{H-1}
     reward: jnp.ndarray  # (H+1, N) decoded rewards; index 0 unused
     cont: jnp.ndarray  # (H+1, N) continue flags: real 1 - terminal at 0, the head's mode after
@@ -33,13 +33,6 @@ class ImagineCarry(NamedTuple):
     z: jnp.ndarray  # (N, L*C)
     h: jnp.ndarray  # (N, D)
     cache: KVCache
-
-
-def state(z: jnp.ndarray, h: jnp.ndarray) -> jnp.ndarray:
-    """The model state s = [z, h] in h's dtype, the compute dtype. Exact: z is one-hot, and the
-    actor, critic, reward and continue heads cast their input to that dtype first; in bfloat16
-    it halves the bytes that the rollout's states take and that every head reads."""
-    return jnp.concatenate([z.astype(h.dtype), h], axis=-1)
 
 
 def start_caches(posterior: Posterior, context: int) -> KVCache:
@@ -85,17 +78,18 @@ def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, netwo
 
         def step(carry: ImagineCarry, noise):
             noise_action, noise_latent = noise
-            out = policy(state(carry.z, carry.h))
-            action = dists.policy_from_noise(out, noise_action, discrete)
+            feat = jnp.concatenate([carry.z, carry.h.astype(carry.z.dtype)], axis=-1)
+            action = dists.policy_from_noise(policy(feat), noise_action, discrete)
             h, cache = apply(WorldModel.step, carry.z, preprocess_action(action, discrete),
                              not_first, carry.cache)
             prior_logits = apply(WorldModel.prior, h)
             z = flat(dists.gumbel_max(prior_logits, noise_latent))
-            return ImagineCarry(z, h, cache), (state(z, h), action)
+            return ImagineCarry(z, h, cache), (jnp.concatenate([z, h.astype(z.dtype)], -1), action)
 
         _, (feats, actions) = jax.lax.scan(step, start, (action_noise, latent_noise),
                                            unroll=unroll)
-        feat = jnp.concatenate([state(start.z, start.h)[None], feats], axis=0)  # (H+1, N, F)
+        feat0 = jnp.concatenate([start.z, start.h.astype(start.z.dtype)], axis=-1)
+        feat = jnp.concatenate([feat0[None], feats], axis=0)  # (H+1, N, F)
         reward = losses.twohot_mean(apply(WorldModel.reward, feats), networks.bins)  # (H, N)
         reward = jnp.concatenate([jnp.zeros_like(reward[:1]), reward], axis=0)
         cont = (apply(WorldModel.cont, feats) > 0).astype(jnp.float32)  # the mode: p > 0.5
