@@ -708,6 +708,7 @@ def main(argv: list[str] | None = None) -> int:
         "num_devices": len(devices),
         "jax_version": jax.__version__,
         "async_dispatch": os.environ.get(ASYNC_DISPATCH_ENV),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "python": platform.python_version(),
         "preset": args.preset,
         "dtype": agent_cfg.model.compute_dtype,

@@ -286,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         "backend": jax.default_backend(),
         "jax_version": jax.__version__,
         "async_dispatch": os.environ.get(train_module.ASYNC_DISPATCH_ENV),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "preset": args.preset,
         "dtype": cfg.agent.model.compute_dtype,
         "unroll": cfg.agent.ac.unroll,

@@ -45,6 +45,7 @@ def test_bench_quick_writes_its_json(tmp_path):
     assert result["preset"] == "debug" and result["dtype"] == "float32"  # the debug agent's
     assert (result["B"], result["T"]) == (8, 16)
     assert "commit" in result and "dirty" in result
+    assert result["xla_flags"] == env.get("XLA_FLAGS", "")
     for key in NUMBERS:
         assert isinstance(result[key], (int, float)) and result[key] > 0, (key, result[key])
     assert set(result["policy_step_ms"]) == {"1", "16"}
