@@ -590,6 +590,13 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
 # Provenance, output.
 
 
+def runtime_settings() -> dict[str, Any]:
+    """The environment's switches that a timing depends on beyond the code: the GPU client's
+    asynchronous launch and XLA_FLAGS (bench.py's, profile_step.py's and profile_loop.py's)."""
+    return {"async_dispatch": os.environ.get(ASYNC_DISPATCH_ENV),
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+
 def write_json(result: dict[str, Any], path: str | pathlib.Path) -> None:
     """One result as an indented JSON file (its folder made if missing), and a line saying so
     (bench.py's, profile_step.py's and profile_loop.py's)."""
@@ -707,8 +714,7 @@ def main(argv: list[str] | None = None) -> int:
         "backend": jax.default_backend(),
         "num_devices": len(devices),
         "jax_version": jax.__version__,
-        "async_dispatch": os.environ.get(ASYNC_DISPATCH_ENV),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        **runtime_settings(),
         "python": platform.python_version(),
         "preset": args.preset,
         "dtype": agent_cfg.model.compute_dtype,

@@ -29,7 +29,6 @@ import concurrent.futures
 import contextlib
 import datetime
 import glob
-import os
 import pathlib
 import shutil
 import sys
@@ -285,8 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         "device": device.device_kind,
         "backend": jax.default_backend(),
         "jax_version": jax.__version__,
-        "async_dispatch": os.environ.get(train_module.ASYNC_DISPATCH_ENV),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        **bench.runtime_settings(),
         "preset": args.preset,
         "dtype": cfg.agent.model.compute_dtype,
         "unroll": cfg.agent.ac.unroll,

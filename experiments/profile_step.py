@@ -27,7 +27,6 @@ import collections
 import datetime
 import glob
 import hashlib
-import os
 import pathlib
 import re
 import statistics
@@ -439,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
         "device": device.device_kind,
         "backend": jax.default_backend(),
         "jax_version": jax.__version__,
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        **bench.runtime_settings(),
         "preset": args.preset,
         "part": args.part,
         "dtype": agent_cfg.model.compute_dtype,
