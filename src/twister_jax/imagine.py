@@ -33,6 +33,7 @@ class ImagineCarry(NamedTuple):
     z: jnp.ndarray  # (N, L*C)
     h: jnp.ndarray  # (N, D)
     cache: KVCache
+    feat: jnp.ndarray  # (H+1, N, F) the states s_0..s_H, written one step at a time
 
 
 def start_caches(posterior: Posterior, context: int) -> KVCache:
@@ -67,8 +68,13 @@ def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, netwo
         apply = lambda method, *a: wm.apply({"params": wm_params}, *a, method=method)
         policy = lambda feat: networks.actor.apply({"params": actor_params}, feat)
         n = posterior.z.shape[0] * posterior.z.shape[1]
-        start = ImagineCarry(posterior.z.reshape(n, -1), posterior.h.reshape(n, -1),
-                             start_caches(posterior, context))
+        z0, h0 = posterior.z.reshape(n, -1), posterior.h.reshape(n, -1)
+        feat0 = jnp.concatenate([z0, h0.astype(z0.dtype)], axis=-1)
+        # The states go into one buffer carried by the scan, step i's at index i + 1 in place,
+        # rather than out as the scan's outputs: unrolled, those are stacked by a concatenation
+        # of all the steps' states at the end, which XLA compiles into slow kernels.
+        feat = jnp.zeros((horizon + 1,) + feat0.shape, feat0.dtype).at[0].set(feat0)
+        start = ImagineCarry(z0, h0, start_caches(posterior, context), feat)
         not_first = jnp.zeros((n,), bool)
         # The rollout's noise in two draws before the scan, so that each step runs no PRNG kernels.
         key_action, key_latent = jax.random.split(key)
@@ -76,20 +82,22 @@ def imagine(wm_params, actor_params, posterior: Posterior, key: jax.Array, netwo
         action_noise = dists.policy_noise(key_action, (horizon, n), wm.action_dim, discrete)
         latent_noise = jax.random.gumbel(key_latent, (horizon, n, c.num_latents, c.num_classes))
 
-        def step(carry: ImagineCarry, noise):
-            noise_action, noise_latent = noise
-            feat = jnp.concatenate([carry.z, carry.h.astype(carry.z.dtype)], axis=-1)
-            action = dists.policy_from_noise(policy(feat), noise_action, discrete)
+        def step(carry: ImagineCarry, inputs):
+            i, noise_action, noise_latent = inputs
+            out = policy(jax.lax.dynamic_index_in_dim(carry.feat, i, keepdims=False))
+            action = dists.policy_from_noise(out, noise_action, discrete)
             h, cache = apply(WorldModel.step, carry.z, preprocess_action(action, discrete),
                              not_first, carry.cache)
             prior_logits = apply(WorldModel.prior, h)
             z = flat(dists.gumbel_max(prior_logits, noise_latent))
-            return ImagineCarry(z, h, cache), (jnp.concatenate([z, h.astype(z.dtype)], -1), action)
+            feat = jax.lax.dynamic_update_index_in_dim(
+                carry.feat, jnp.concatenate([z, h.astype(z.dtype)], -1), i + 1, axis=0)
+            return ImagineCarry(z, h, cache, feat), action
 
-        _, (feats, actions) = jax.lax.scan(step, start, (action_noise, latent_noise),
-                                           unroll=unroll)
-        feat0 = jnp.concatenate([start.z, start.h.astype(start.z.dtype)], axis=-1)
-        feat = jnp.concatenate([feat0[None], feats], axis=0)  # (H+1, N, F)
+        end, actions = jax.lax.scan(step, start, (jnp.arange(horizon), action_noise,
+                                                  latent_noise), unroll=unroll)
+        feat = end.feat  # (H+1, N, F)
+        feats = feat[1:]
         reward = losses.twohot_mean(apply(WorldModel.reward, feats), networks.bins)  # (H, N)
         reward = jnp.concatenate([jnp.zeros_like(reward[:1]), reward], axis=0)
         cont = (apply(WorldModel.cont, feats) > 0).astype(jnp.float32)  # the mode: p > 0.5

@@ -6,12 +6,15 @@ enter only through the distance between query and key (sinusoidal relative encod
 by a learned linear layer, with the global content bias u and position bias v of
 Transformer-XL), so a token's output does not depend on its absolute time: the same code serves
 the parallel masked pass over a replay window (`memory=None`) and the cached step of
-imagination and acting (`memory` = the keys and values of the last `context` tokens); only the
-lookup of the position scores by distance differs (a one-hot matmul in the differentiated
-pass, a gather in the step).
+imagination and acting (`memory` = the keys and values of the last `context` tokens), with the
+same parameters and projections; only the attention's arithmetic differs (batched matmuls and a
+one-hot lookup of the position scores in the differentiated pass, and slot by slot for the
+step's single query, `_one_query_attention`).
 """
 
 from __future__ import annotations
+
+import functools
 
 import flax.linen as nn
 import jax
@@ -79,8 +82,9 @@ class RelativeAttention(nn.Module):
 
     @nn.compact
     def __call__(self, x, memory, mask, dist, deterministic: bool):
-        """x [N, Tq, D]; memory None or (k, v) [N, M, heads, d_head]; mask [N, Tq, M + Tq] bool;
-        dist [Tq, M + Tq] int32 in [0, context], a constant or traced (a ring buffer's slots).
+        """x [N, Tq, D]; memory None or (k, v) [N, M, heads, d_head] (then Tq = 1); mask
+        [N, Tq, M + Tq] bool; dist [Tq, M + Tq] int32 in [0, context], a constant or traced (a
+        ring buffer's slots).
         Returns (out [N, Tq, D], (k, v) of the new tokens)."""
         n, tq, d_in = x.shape
         heads, dh, c = self.num_heads, self.width // self.num_heads, self.context + 1
@@ -107,28 +111,53 @@ class RelativeAttention(nn.Module):
         q_u, k, v = jnp.split(qkv.reshape(n, tq, 3 * heads, dh), 3, axis=2)  # (N, Tq, heads, dh)
         by_dist = by_dist.reshape(n, tq, heads, c).transpose(0, 2, 1, 3)  # (N, heads, Tq, C+1)
         new_kv = (k, v)
-        if memory is not None:
-            k = jnp.concatenate([memory[0].astype(k.dtype), k], axis=1)
-            v = jnp.concatenate([memory[1].astype(v.dtype), v], axis=1)
-        content = jnp.einsum("nqhd,nkhd->nhqk", q_u, k)
         if memory is None:
+            content = jnp.einsum("nqhd,nkhd->nhqk", q_u, k)
             # The parallel pass is differentiated: a one-hot matmul, whose gradient is a matmul
             # too (a gather's is a scatter-add).
             onehot = jax.nn.one_hot(dist, c, dtype=by_dist.dtype)  # (Tq, Tk, C+1)
             position = jnp.einsum("nhqc,qkc->nhqk", by_dist, onehot)
+            scores = (content + position).astype(jnp.float32) / np.sqrt(dh)
+            scores = jnp.where(mask[:, None], scores, NEG_INF)
+            weights = jax.nn.softmax(scores, axis=-1)
+            weights = nn.Dropout(self.dropout)(weights, deterministic=deterministic)
+            out = jnp.einsum("nhqk,nkhd->nqhd", weights.astype(self.dtype), v)
         else:
-            # The cached step (imagination and acting, never differentiated): a gather by the
-            # ring buffer's distances, which can fuse into the softmax's kernel.
-            position = jnp.take_along_axis(by_dist, dist[None, None], axis=-1,
-                                           mode="promise_in_bounds")  # dist in [0, C]
-        scores = (content + position).astype(jnp.float32) / np.sqrt(dh)
-        scores = jnp.where(mask[:, None], scores, NEG_INF)
-        weights = jax.nn.softmax(scores, axis=-1)
-        weights = nn.Dropout(self.dropout)(weights, deterministic=deterministic)
-        out = jnp.einsum("nhqk,nkhd->nqhd", weights.astype(self.dtype), v).reshape(n, tq, -1)
+            # The cached step (imagination and acting, never differentiated), one query a
+            # sequence: slot by slot, with the position scores picked by the ring buffer's
+            # distances.
+            if tq != 1:
+                raise ValueError(f"the cached step takes one query per sequence, got {tq}")
+            out = _one_query_attention(q_u[:, 0], k[:, 0], v[:, 0], memory, by_dist[:, :, 0],
+                                       mask[:, 0], dist[0], dh)
+        out = out.astype(self.dtype).reshape(n, tq, -1)
         out = nn.Dense(self.width, kernel_init=dense_init, dtype=self.dtype, name="out")(out)
         out = nn.Dropout(self.dropout)(out, deterministic=deterministic)
         return out, new_kv
+
+
+def _one_query_attention(q, k, v, memory, by_dist, mask, dist, dh):
+    """The cached step's attention of one query per sequence, slot by slot: the score of each
+    of the M cached keys and the new one is its own product summed over d_head, and the softmax
+    and the weighted sum of the values are elementwise over the M + 1 slots, so that no
+    contraction of a single query goes through a batched matmul. q, k, v [N, heads, d_head];
+    memory (k, v) [N, M, heads, d_head]; by_dist [N, heads, C+1] the position scores by
+    distance; mask [N, M + 1] bool; dist [M + 1] int32. Returns [N, heads, d_head] float32."""
+    f32 = jnp.float32
+    m = memory[0].shape[1]
+    keys = [memory[0][:, i] for i in range(m)] + [k]
+    values = [memory[1][:, i] for i in range(m)] + [v]
+    q = q.astype(f32)
+    scores = []
+    for i, key in enumerate(keys):
+        position = jax.lax.dynamic_index_in_dim(by_dist, dist[i], axis=-1, keepdims=False)
+        score = (jnp.sum(q * key.astype(f32), axis=-1) + position.astype(f32)) / np.sqrt(dh)
+        scores.append(jnp.where(mask[:, i, None], score, NEG_INF))  # (N, heads)
+    top = functools.reduce(jnp.maximum, scores)
+    weights = [jnp.exp(score - top) for score in scores]
+    total = functools.reduce(jnp.add, weights)
+    return functools.reduce(jnp.add, [(w / total)[..., None] * value.astype(f32)
+                                      for w, value in zip(weights, values, strict=True)])
 
 
 class Block(nn.Module):
