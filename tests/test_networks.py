@@ -19,7 +19,12 @@ from twister_jax.envs.base import ActionSpec
 from twister_jax.info import component_counts, count
 from twister_jax.networks import WorldModel, make_networks
 from twister_jax.networks.heads import CPCHeads
-from twister_jax.networks.vision import StridedConvTranspose, conv_patches, dense_init
+from twister_jax.networks.vision import (
+    StridedConv,
+    StridedConvTranspose,
+    conv_patches,
+    dense_init,
+)
 from twister_jax.world_model import flat
 
 
@@ -268,6 +273,29 @@ def test_conv_patches_equals_lax(shape, kernel, stride):
 def test_conv_patches_refuses_a_channel_mismatch():
     with pytest.raises(ValueError, match="input has 3 channels, the kernel 4"):
         conv_patches(jnp.zeros((1, 4, 4, 3)), jnp.zeros((2, 2, 4, 1)))
+
+
+@pytest.mark.parametrize("cin,cout,size", [(3, 32, (8, 6)), (16, 8, (8, 6)), (4, 5, (7, 9))])
+def test_strided_conv_equals_flax(cin, cout, size):
+    """StridedConv, jitted and not, gives nn.Conv (kernel 4, stride 2, padding 1, no bias): the
+    same parameter, name and initial value, output and gradients, on even and odd sizes."""
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(2, *size, cin)), jnp.float32)
+    new = StridedConv(cout)
+    old = nn.Conv(cout, (4, 4), strides=(2, 2), padding=((1, 1), (1, 1)), use_bias=False,
+                  kernel_init=dense_init)
+    params = new.init(jax.random.PRNGKey(1), x)
+    chex.assert_trees_all_equal(params, old.init(jax.random.PRNGKey(1), x))
+    want = old.apply(params, x)
+    chex.assert_shape(want, (2, size[0] // 2, size[1] // 2, cout))
+    for fn in (new.apply, jax.jit(new.apply)):
+        np.testing.assert_allclose(fn(params, x), want, rtol=1e-5, atol=1e-5)
+    w = jnp.asarray(rng.normal(size=want.shape), jnp.float32)
+    want_grad = jax.grad(lambda p, x: jnp.sum(w * old.apply(p, x)), (0, 1))(params, x)
+    got_grad = jax.jit(jax.grad(lambda p, x: jnp.sum(w * new.apply(p, x)), (0, 1)))(params, x)
+    for g, v in zip(jax.tree_util.tree_leaves(got_grad), jax.tree_util.tree_leaves(want_grad),
+                    strict=True):
+        np.testing.assert_allclose(g, v, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("cin,cout", [(32, 3), (3, 32), (16, 8)])

@@ -7,9 +7,10 @@ one matmul over the four shifted views of its input (`conv_patches`). The result
 parameters (a `kernel` [4, 4, in, out] under the names `ConvTranspose_i`) are those of
 `nn.ConvTranspose`. As cuDNN convolutions in bfloat16 on an H200, the decoder's forward and
 backward passes took 6.7 ms of a 12.9 ms world-model update, 3.9 ms of it the input gradient of
-its last layer; as matmuls, 2.1 ms. The encoder keeps `nn.Conv`: its patches (sixteen stride-2
-views, or four of a space-to-depth view) were slower to gather than cuDNN's convolutions
-(experiments/README.md).
+its last layer; as matmuls, 2.1 ms. The encoder's first layer, with its 3 input channels, is one
+patch matmul on the space-to-depth view of its input (`StridedConv`; cuDNN ran its forward pass
+in a generic kernel, 0.41 ms on an H200); its other layers keep `nn.Conv`, whose patches were
+slower to gather than cuDNN's convolutions (experiments/README.md).
 """
 
 from __future__ import annotations
@@ -37,6 +38,36 @@ def conv_patches(x: jnp.ndarray, kernel: jnp.ndarray, stride: int = 1) -> jnp.nd
              for i in range(kh) for j in range(kw)]
     patches = jnp.concatenate(views, axis=-1)  # [N, Ho, Wo, kh * kw * C]
     return jnp.dot(patches, kernel.reshape(kh * kw * c, o))
+
+
+class StridedConv(nn.Module):
+    """`nn.Conv(features, (4, 4), strides=(2, 2), padding=((1, 1), (1, 1)), use_bias=False)`,
+    [N, H, W, C] -> [N, floor(H / 2), floor(W / 2), features], as one patch matmul.
+
+    Kernel row 2t + p (t, p in {0, 1}) meets padded input row 2(i + t) + p at output row i: on
+    the padded input's space-to-depth view [N, H' / 2, W' / 2, 4 C] (channels in (p, q, c)
+    order) the convolution is a 2 x 2 one with stride 1, whose patches are four shifted views.
+    The encoder's first layer uses it: with 3 input channels cuDNN's convolution runs there in
+    a generic, slow kernel.
+    """
+
+    features: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        n, h, w, c = x.shape
+        f = self.features
+        kernel = self.param("kernel", dense_init, (4, 4, c, f))
+        ho, wo = h // 2, w // 2
+        # Padding 1 on each side, and one more row or column at the end of an odd size (past
+        # the last output's window), so that the space-to-depth view divides evenly.
+        x = jnp.pad(x.astype(self.dtype), ((0, 0), (1, 1 + h % 2), (1, 1 + w % 2), (0, 0)))
+        hp, wp = x.shape[1] // 2, x.shape[2] // 2
+        x = x.reshape(n, hp, 2, wp, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(n, hp, wp, 4 * c)
+        k = kernel.reshape(2, 2, 2, 2, c, f).transpose(0, 2, 1, 3, 4, 5)  # (t, u, p, q, c, f)
+        out = conv_patches(x, k.reshape(2, 2, 4 * c, f).astype(self.dtype))
+        return out[:, :ho, :wo]
 
 
 class StridedConvTranspose(nn.Module):
@@ -91,9 +122,13 @@ class Encoder(nn.Module):
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
         lead = obs.shape[:-3]
         x = preprocess_obs(obs, self.dtype).reshape((-1,) + obs.shape[-3:])
-        for ch in self.channels:
-            x = nn.Conv(ch, (4, 4), strides=(2, 2), padding=((1, 1), (1, 1)), use_bias=False,
-                        kernel_init=dense_init, dtype=self.dtype)(x)
+        for i, ch in enumerate(self.channels):
+            if i == 0:
+                x = StridedConv(ch, self.dtype, name="Conv_0")(x)
+            else:
+                x = nn.Conv(ch, (4, 4), strides=(2, 2), padding=((1, 1), (1, 1)),
+                            use_bias=False, kernel_init=dense_init, dtype=self.dtype,
+                            name=f"Conv_{i}")(x)
             x = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)(x)
             x = nn.silu(x).astype(self.dtype)
         x = x.reshape((x.shape[0], -1))  # (N, 4096)
