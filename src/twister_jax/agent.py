@@ -43,8 +43,18 @@ class TrainState:
 
 
 def adam(lr: float, eps: float, clip: float) -> optax.GradientTransformation:
-    """Adam (betas 0.9, 0.999) after clipping the global gradient norm; constant lr."""
-    return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr, b1=0.9, b2=0.999, eps=eps))
+    """Adam (betas 0.9, 0.999) after clipping the global gradient norm; constant lr. The
+    gradients and moments are one flat vector (`optax.flatten`): a few kernels over all the
+    parameters rather than several per leaf."""
+    return optax.flatten(optax.chain(optax.clip_by_global_norm(clip),
+                                     optax.adam(lr, b1=0.9, b2=0.999, eps=eps)))
+
+
+def grad_norm(grads) -> jax.Array:
+    """The global norm of `grads`, over the same concatenation that `optax.flatten` builds for
+    `adam`, which XLA can then share with the clipping's norm."""
+    leaves = jax.tree_util.tree_leaves(grads)
+    return optax.tree.norm(jnp.concatenate([jnp.reshape(g, [-1]) for g in leaves]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,7 +114,7 @@ class Agent:
             state.wm_params, batch, key, self.networks, self.config, self.discrete)
         updates, wm_opt_state = self.wm_opt.update(wm_grads, state.wm_opt_state, state.wm_params)
         wm_params = optax.apply_updates(state.wm_params, updates)
-        metrics["grad_norm/wm"] = optax.tree.norm(wm_grads)
+        metrics["grad_norm/wm"] = grad_norm(wm_grads)
         return state.replace(wm_params=wm_params, wm_opt_state=wm_opt_state), metrics, posterior
 
     def behaviour_update(self, state: TrainState, posterior, key: jax.Array):
@@ -126,8 +136,8 @@ class Agent:
         rate = cfg.ac.slow_critic_rate
         slow = jax.tree_util.tree_map(lambda s, c: s + rate * (c - s),
                                       state.slow_critic_params, critic_params)
-        metrics["grad_norm/actor"] = optax.tree.norm(actor_grads)
-        metrics["grad_norm/critic"] = optax.tree.norm(critic_grads)
+        metrics["grad_norm/actor"] = grad_norm(actor_grads)
+        metrics["grad_norm/critic"] = grad_norm(critic_grads)
         new_state = state.replace(
             actor_params=actor_params, critic_params=critic_params, slow_critic_params=slow,
             actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
