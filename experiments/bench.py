@@ -7,7 +7,8 @@
 Measured (medians after warm-up; compilation is timed apart, as `compile_s`):
   train_step_ms     the jitted `Agent.train_step` on a synthetic B x T batch already on device,
                     each call waited for; train_step_back_to_back_ms is the mean of the same
-                    calls dispatched one after the other, as training dispatches them
+                    calls dispatched one after the other, as training dispatches them, and
+                    train_step_dispatch_ms the median time until such a call returned
   wm_step_ms        its world-model part alone: loss, gradient and Adam update
   ac_step_ms        its behaviour part alone: imagination from a fixed posterior, actor-critic
                     loss, gradients and updates
@@ -265,15 +266,19 @@ def median_step_ms(step: Callable, carry, keys: list, warmup: int):
 
 def back_to_back_ms(step: Callable, carry, keys: list):
     """Runs carry, out = step(carry, key) for every key without waiting in between, as the
-    training loop dispatches its updates, then blocks once; returns the final carry and the
-    mean milliseconds per call: the step's throughput, with the host's launch of one step
-    overlapping the device's run of the one before where the runtime allows it."""
+    training loop dispatches its updates, then blocks once. Returns the final carry, the mean
+    milliseconds per call (the step's throughput, with the host's launch of one step
+    overlapping the device's run of the one before where the runtime allows it) and the median
+    milliseconds until a call returned (the host's cost of dispatching a step: where it is above
+    the device's time, the loop waits on the host)."""
     start = time.perf_counter()
-    out = None
+    out, dispatch = None, []
     for key in keys:
+        call = time.perf_counter()
         carry, out = step(carry, key)
+        dispatch.append(1e3 * (time.perf_counter() - call))
     jax.block_until_ready((carry, out))
-    return carry, 1e3 * (time.perf_counter() - start) / len(keys)
+    return carry, 1e3 * (time.perf_counter() - start) / len(keys), statistics.median(dispatch)
 
 
 def step_keys(seed: int, n: int) -> list:
@@ -361,7 +366,7 @@ def bench_learning(agent: Agent, args, rng: np.random.Generator) -> dict[str, An
 
     state, out["train_step_ms"] = median_step_ms(
         lambda s, k: agent.train_step(s, batch, k), state, keys, args.warmup)
-    state, out["train_step_back_to_back_ms"] = back_to_back_ms(
+    state, out["train_step_back_to_back_ms"], out["train_step_dispatch_ms"] = back_to_back_ms(
         lambda s, k: agent.train_step(s, batch, k), state, keys[args.warmup:])
     state, (_, posterior) = wm_step(state, batch, keys[0])  # the fixed posterior of ac_step
     state, out["wm_step_ms"] = median_step_ms(
@@ -639,7 +644,8 @@ def print_table(result: dict[str, Any]) -> None:
         ("device", f"{result['device']} ({result['backend']}, jax {result['jax_version']})"),
         ("preset", f"{result['preset']} {result['dtype']}, B={result['B']} T={result['T']}"),
         ("train_step", fmt(result["train_step_ms"], " ms")
-         + f" ({fmt(result['train_step_back_to_back_ms'], ' ms')} back to back)"),
+         + f" ({fmt(result['train_step_back_to_back_ms'], ' ms')} back to back, "
+         + f"{fmt(result.get('train_step_dispatch_ms'), ' ms')} to dispatch)"),
         ("  world model", fmt(result["wm_step_ms"], " ms")),
         ("  actor-critic", fmt(result["ac_step_ms"], " ms")),
         ("  wm forward only", fmt(result["wm_forward_ms"], " ms")),

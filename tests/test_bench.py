@@ -19,8 +19,8 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 import bench  # noqa: E402
 
-NUMBERS = ("train_step_ms", "train_step_back_to_back_ms", "wm_step_ms", "ac_step_ms",
-           "compile_s", "agent_steps_per_s", "projected_100k_min", "train_step_flops",
+NUMBERS = ("train_step_ms", "train_step_back_to_back_ms", "train_step_dispatch_ms", "wm_step_ms",
+           "ac_step_ms", "compile_s", "agent_steps_per_s", "projected_100k_min", "train_step_flops",
            "train_step_tflops", "train_step_flops_jaxpr")
 STRINGS = ("device", "backend", "jax_version", "preset", "command", "date")
 
@@ -78,14 +78,14 @@ def test_a_package_missing_for_training_stops_the_bench_before_timing(monkeypatc
 
 def test_back_to_back_runs_every_step_in_order():
     """back_to_back_ms threads the carry through every call, as the blocking median does, and
-    gives the mean time of a call."""
+    gives the mean time of a call and the median time for one to return."""
     import jax
     import jax.numpy as jnp
 
     step = jax.jit(lambda c, k: (c * 2 + k, c))
     keys = [jnp.float32(k) for k in (1, 2, 3)]
-    carry, ms = bench.back_to_back_ms(step, jnp.float32(0), keys)
-    assert float(carry) == ((0 * 2 + 1) * 2 + 2) * 2 + 3 and ms > 0
+    carry, ms, dispatch_ms = bench.back_to_back_ms(step, jnp.float32(0), keys)
+    assert float(carry) == ((0 * 2 + 1) * 2 + 2) * 2 + 3 and ms > 0 and dispatch_ms > 0
     same, _ = bench.median_step_ms(step, jnp.float32(0), keys, 0)
     assert float(same) == float(carry)
 
