@@ -69,7 +69,9 @@ def make_pipelined(agent, batch, stream: bool):
         state, _, posterior = agent.world_model_update(state, batch, key_wm)
         return state.replace(**ac), posterior, next_key_imag
 
-    return jax.jit(pipelined, donate_argnums=0)
+    # The posterior is donated with the state, so that, as it would in the training state, it
+    # can keep its buffer from call to call.
+    return jax.jit(pipelined, donate_argnums=(0, 1))
 
 
 def time_calls(call, carry, keys: list, warmup: int) -> tuple[dict, object]:
