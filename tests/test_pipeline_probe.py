@@ -26,9 +26,12 @@ def test_pipelined_updates_equal_the_sequential_ones():
                for _ in range(3)]
     keys = [jax.random.PRNGKey(i + 1) for i in range(3)]
 
+    # The reference: each update's two halves one after the other, as `Agent.update` runs them.
     sequential = agent.init(jax.random.PRNGKey(0))
     for batch, key in zip(batches, keys, strict=True):
-        sequential, _ = agent.train_step(sequential, batch, key)
+        key_wm, key_imag = jax.random.split(key)
+        sequential, _, posterior = agent.world_model_update(sequential, batch, key_wm)
+        sequential, _ = agent.behaviour_update(sequential, posterior, key_imag)
 
     # World-model step 1 alone; then steps 2 and 3 beside actor-critic steps 1 and 2 (on the
     # second stream, which a CPU ignores); then actor-critic step 3 alone.
