@@ -8,7 +8,8 @@ k; the actor-critic step k-1 needs those same params and step k-1's posterior st
 program holding both, the second one call behind, gives the sequential updates' results
 (`Agent.update`, one after the other) up to float rounding, with the actor one update older
 while acting. This times, on one synthetic batch already on the device, each call waited for
-(`*_alone_ms`, median) and calls back to back (`*_b2b_ms`, mean):
+(`alone_ms`, median) and calls back to back (`b2b_ms`, mean; `dispatch_ms`, the median time
+until one returned), with bench.py's timers:
 
 - `seq`: `Agent.train_step`, the sequential update;
 - `pipe`: both steps in one program on one stream;
@@ -26,7 +27,6 @@ import datetime
 import json
 import os
 import pathlib
-import statistics
 import sys
 import time
 
@@ -74,28 +74,17 @@ def make_pipelined(agent, batch, stream: bool):
     return jax.jit(pipelined, donate_argnums=(0, 1))
 
 
-def time_calls(call, carry, keys: list, warmup: int) -> tuple[dict, object]:
-    """call(carry, key) -> carry: the first call's seconds (compilation), the median ms of calls
-    each waited for, and the mean ms of as many calls back to back."""
+def time_calls(call, carry, keys: list, warmup: int) -> dict:
+    """call(carry, key) -> (carry, out), timed by bench's helpers: the first call's seconds
+    (compilation), then after `warmup` calls the median ms of half the rest each waited for, and
+    the mean ms of the other half back to back with the median ms until such a call returned."""
     start = time.perf_counter()
-    carry = jax.block_until_ready(call(carry, keys[0]))
+    carry = jax.block_until_ready(call(carry, keys[0]))[0]
     first_s = time.perf_counter() - start
-    for key in keys[1:warmup]:
-        carry = call(carry, key)
-    jax.block_until_ready(carry)
-    half = (len(keys) - warmup) // 2
-    alone = []
-    for key in keys[warmup:warmup + half]:
-        start = time.perf_counter()
-        carry = jax.block_until_ready(call(carry, key))
-        alone.append(1e3 * (time.perf_counter() - start))
-    rest = keys[warmup + half:]
-    start = time.perf_counter()
-    for key in rest:
-        carry = call(carry, key)
-    jax.block_until_ready(carry)
-    b2b = 1e3 * (time.perf_counter() - start) / len(rest)
-    return {"first_call_s": first_s, "alone_ms": statistics.median(alone), "b2b_ms": b2b}, carry
+    half = warmup + (len(keys) - warmup) // 2
+    carry, alone = bench.median_step_ms(call, carry, keys[1:half], warmup - 1)
+    _, b2b, dispatch = bench.back_to_back_ms(call, carry, keys[half:])
+    return {"first_call_s": first_s, "alone_ms": alone, "b2b_ms": b2b, "dispatch_ms": dispatch}
 
 
 def main(argv=None) -> dict:
@@ -114,8 +103,7 @@ def main(argv=None) -> dict:
     agent = make_agent(cfg, ActionSpec(True, 6))
     batch = jax.device_put(bench.synthetic_batch(np.random.default_rng(0), cfg.batch_size,
                                                  cfg.seq_len, 6))
-    root = jax.random.PRNGKey(1)
-    keys = [jax.random.fold_in(root, i) for i in range(args.warmup + args.steps)]
+    keys = bench.step_keys(1, args.warmup + args.steps)
     result = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
               "jax_version": jax.__version__, "preset": args.preset, "dtype": args.dtype,
               "command": " ".join(["experiments/pipeline_probe.py", *sys.argv[1:]]),
@@ -133,16 +121,15 @@ def main(argv=None) -> dict:
         state = agent.init(jax.random.PRNGKey(0))
         try:
             if name == "seq":
-                timed, _ = time_calls(lambda s, k: agent.train_step(s, batch, k)[0], state,
-                                      keys, args.warmup)
+                timed = time_calls(lambda s, k: agent.train_step(s, batch, k), state, keys,
+                                   args.warmup)
             else:
                 step = make_pipelined(agent, batch, stream=name == "stream")
                 key_wm, key_imag = jax.random.split(jax.random.PRNGKey(2))
-                _, _, posterior = jax.jit(agent.world_model_update)(
-                    agent.init(jax.random.PRNGKey(0)), batch, key_wm)
-                carry = (state, posterior, key_imag)
-                timed, _ = time_calls(lambda c, k, step=step: step(*c, k), carry, keys,
-                                      args.warmup)
+                # The first posterior, from the fresh state (not donated here).
+                _, _, posterior = jax.jit(agent.world_model_update)(state, batch, key_wm)
+                timed = time_calls(lambda c, k, step=step: (step(*c, k), None),
+                                   (state, posterior, key_imag), keys, args.warmup)
         except Exception as e:  # noqa: BLE001  (a version that fails is recorded, not fatal)
             timed = {"error": f"{type(e).__name__}: {e}"[:2000]}
         record(name, timed)
