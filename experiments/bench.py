@@ -8,7 +8,7 @@ Measured (medians after warm-up; compilation is timed apart, as `compile_s`):
   train_step_ms     the jitted `Agent.train_step` on a synthetic B x T batch already on device,
                     each call waited for; train_step_back_to_back_ms is the mean of the same
                     calls dispatched one after the other, as training dispatches them, and
-                    train_step_dispatch_ms the median time until such a call returned
+                    train_step_launch_ms the median time until a waited-for call returned
   wm_step_ms        its world-model part alone: loss, gradient and Adam update
   ac_step_ms        its behaviour part alone: imagination from a fixed posterior, actor-critic
                     loss, gradients and updates
@@ -253,32 +253,36 @@ def xla_flops(compiled) -> float | None:
 
 def median_step_ms(step: Callable, carry, keys: list, warmup: int):
     """Runs carry, out = step(carry, key) for every key, blocking on each; returns the final
-    carry and the median milliseconds of the calls after the first `warmup`."""
-    times = []
+    carry, the median milliseconds of the calls after the first `warmup`, and the median
+    milliseconds until such a call returned: the host's cost of launching a step onto an idle
+    device (where it is above the device's time, a loop that launches ahead waits on the
+    host)."""
+    times, launches = [], []
     for i, key in enumerate(keys):
         start = time.perf_counter()
         carry, out = step(carry, key)
+        returned = time.perf_counter()
         jax.block_until_ready((carry, out))
         if i >= warmup:
             times.append(1e3 * (time.perf_counter() - start))
-    return carry, statistics.median(times)
+            launches.append(1e3 * (returned - start))
+    return carry, statistics.median(times), statistics.median(launches)
 
 
 def back_to_back_ms(step: Callable, carry, keys: list):
     """Runs carry, out = step(carry, key) for every key without waiting in between, as the
-    training loop dispatches its updates, then blocks once. Returns the final carry, the mean
-    milliseconds per call (the step's throughput, with the host's launch of one step
-    overlapping the device's run of the one before where the runtime allows it) and the median
-    milliseconds until a call returned (the host's cost of dispatching a step: where it is above
-    the device's time, the loop waits on the host)."""
+    training loop dispatches its updates, then blocks once. Returns the final carry and the
+    mean milliseconds per call: the step's throughput, with the host's launch of one step
+    overlapping the device's run of the one before where the runtime allows it. (Once the
+    runtime's queue of launched steps is full, a call returns only as the device finishes an
+    earlier one, so the time until a call returns here is not the host's cost; see
+    `median_step_ms`.)"""
     start = time.perf_counter()
-    out, dispatch = None, []
+    out = None
     for key in keys:
-        call = time.perf_counter()
         carry, out = step(carry, key)
-        dispatch.append(1e3 * (time.perf_counter() - call))
     jax.block_until_ready((carry, out))
-    return carry, 1e3 * (time.perf_counter() - start) / len(keys), statistics.median(dispatch)
+    return carry, 1e3 * (time.perf_counter() - start) / len(keys)
 
 
 def step_keys(seed: int, n: int) -> list:
@@ -364,21 +368,21 @@ def bench_learning(agent: Agent, args, rng: np.random.Generator) -> dict[str, An
         **{f"{name}_flops_jaxpr": compiled[name].flops_jaxpr for name in parts},
     }
 
-    state, out["train_step_ms"] = median_step_ms(
+    state, out["train_step_ms"], out["train_step_launch_ms"] = median_step_ms(
         lambda s, k: agent.train_step(s, batch, k), state, keys, args.warmup)
-    state, out["train_step_back_to_back_ms"], out["train_step_dispatch_ms"] = back_to_back_ms(
+    state, out["train_step_back_to_back_ms"] = back_to_back_ms(
         lambda s, k: agent.train_step(s, batch, k), state, keys[args.warmup:])
     state, (_, posterior) = wm_step(state, batch, keys[0])  # the fixed posterior of ac_step
-    state, out["wm_step_ms"] = median_step_ms(
+    state, out["wm_step_ms"], _ = median_step_ms(
         lambda s, k: wm_step(s, batch, k), state, keys, args.warmup)
-    state, out["ac_step_ms"] = median_step_ms(
+    state, out["ac_step_ms"], _ = median_step_ms(
         lambda s, k: ac_step(s, posterior, k), state, keys, args.warmup)
     # Forward passes alone (the state is not donated: the carry passes through unchanged).
     out["wm_forward_ms"] = out["imagine_forward_ms"] = None
     if not args.quick:
-        _, out["wm_forward_ms"] = median_step_ms(
+        _, out["wm_forward_ms"], _ = median_step_ms(
             lambda s, k: (s, forward["wm_forward"](s, batch, k)), state, keys, args.warmup)
-        _, out["imagine_forward_ms"] = median_step_ms(
+        _, out["imagine_forward_ms"], _ = median_step_ms(
             lambda s, k: (s, forward["imagine_forward"](s, posterior, k)), state, keys,
             args.warmup)
     out["policy_step_ms"] = {str(n): bench_policy(agent, state, obs, policy_keys, args.warmup)
@@ -405,8 +409,7 @@ def bench_policy(agent: Agent, state: TrainState, obs: np.ndarray, keys: list,
         return (pstate, not_first), np.asarray(action)
 
     start = (agent.initial_policy_state(num_envs), np.ones(num_envs, bool))
-    _, ms = median_step_ms(step, start, keys, warmup)
-    return ms
+    return median_step_ms(step, start, keys, warmup)[1]
 
 
 def bench_env(name: str, num_envs: int, agent_steps: int, seed: int, workers: int = 0) -> float:
@@ -645,7 +648,7 @@ def print_table(result: dict[str, Any]) -> None:
         ("preset", f"{result['preset']} {result['dtype']}, B={result['B']} T={result['T']}"),
         ("train_step", fmt(result["train_step_ms"], " ms")
          + f" ({fmt(result['train_step_back_to_back_ms'], ' ms')} back to back, "
-         + f"{fmt(result.get('train_step_dispatch_ms'), ' ms')} to dispatch)"),
+         + f"{fmt(result.get('train_step_launch_ms'), ' ms')} to launch)"),
         ("  world model", fmt(result["wm_step_ms"], " ms")),
         ("  actor-critic", fmt(result["ac_step_ms"], " ms")),
         ("  wm forward only", fmt(result["wm_forward_ms"], " ms")),

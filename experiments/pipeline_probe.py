@@ -8,14 +8,16 @@ k; the actor-critic step k-1 needs those same params and step k-1's posterior st
 program holding both, the second one call behind, gives the sequential updates' results
 (`Agent.update`, one after the other) up to float rounding, with the actor one update older
 while acting. This times, on one synthetic batch already on the device, each call waited for
-(`alone_ms`, median) and calls back to back (`b2b_ms`, mean; `dispatch_ms`, the median time
-until one returned), with bench.py's timers:
+(`alone_ms`, median; `launch_ms`, the median time until such a call returned) and calls back
+to back (`b2b_ms`, mean), with bench.py's timers:
 
 - `seq`: `Agent.train_step`, the sequential update;
 - `pipe`: both steps in one program on one stream;
 - `stream`: the same with the actor-critic step on a second GPU stream (jax's `compute_on`,
   `gpu_stream:1`), so that its small kernels may run beside the world model's; a CPU ignores
-  the annotation.
+  the annotation. On jax 0.11.2 (an H100, 2026-12-24) XLA rejects the annotated step at its
+  first call ("No ExecutionStreamId found" for an instruction inside the imagination); the
+  version's entry in the JSON is then that error.
 
 The JSON is rewritten after each version, so a run cut short keeps what it measured.
 """
@@ -82,9 +84,9 @@ def time_calls(call, carry, keys: list, warmup: int) -> dict:
     carry = jax.block_until_ready(call(carry, keys[0]))[0]
     first_s = time.perf_counter() - start
     half = warmup + (len(keys) - warmup) // 2
-    carry, alone = bench.median_step_ms(call, carry, keys[1:half], warmup - 1)
-    _, b2b, dispatch = bench.back_to_back_ms(call, carry, keys[half:])
-    return {"first_call_s": first_s, "alone_ms": alone, "b2b_ms": b2b, "dispatch_ms": dispatch}
+    carry, alone, launch = bench.median_step_ms(call, carry, keys[1:half], warmup - 1)
+    _, b2b = bench.back_to_back_ms(call, carry, keys[half:])
+    return {"first_call_s": first_s, "alone_ms": alone, "b2b_ms": b2b, "launch_ms": launch}
 
 
 def main(argv=None) -> dict:

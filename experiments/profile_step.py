@@ -415,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     step = lambda s, k: jitted(s, data, k)
-    state, step_ms = bench.median_step_ms(step, state, keys[:3 + args.timed], 3)
+    state, step_ms, _ = bench.median_step_ms(step, state, keys[:3 + args.timed], 3)
     print(f"{args.part} step: {step_ms:.2f} ms (median of {args.timed})", flush=True)
 
     trace_dir = tempfile.mkdtemp(prefix="profile-step-")

@@ -19,7 +19,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 import bench  # noqa: E402
 
-NUMBERS = ("train_step_ms", "train_step_back_to_back_ms", "train_step_dispatch_ms", "wm_step_ms",
+NUMBERS = ("train_step_ms", "train_step_back_to_back_ms", "train_step_launch_ms", "wm_step_ms",
            "ac_step_ms", "compile_s", "agent_steps_per_s", "projected_100k_min", "train_step_flops",
            "train_step_tflops", "train_step_flops_jaxpr")
 STRINGS = ("device", "backend", "jax_version", "preset", "command", "date")
@@ -77,16 +77,17 @@ def test_a_package_missing_for_training_stops_the_bench_before_timing(monkeypatc
 
 
 def test_back_to_back_runs_every_step_in_order():
-    """back_to_back_ms threads the carry through every call, as the blocking median does, and
-    gives the mean time of a call and the median time for one to return."""
+    """back_to_back_ms threads the carry through every call, as the blocking median does; the
+    median also gives the time for a call to return, no longer than the call's."""
     import jax
     import jax.numpy as jnp
 
     step = jax.jit(lambda c, k: (c * 2 + k, c))
     keys = [jnp.float32(k) for k in (1, 2, 3)]
-    carry, ms, dispatch_ms = bench.back_to_back_ms(step, jnp.float32(0), keys)
-    assert float(carry) == ((0 * 2 + 1) * 2 + 2) * 2 + 3 and ms > 0 and dispatch_ms > 0
-    same, _ = bench.median_step_ms(step, jnp.float32(0), keys, 0)
+    carry, ms = bench.back_to_back_ms(step, jnp.float32(0), keys)
+    assert float(carry) == ((0 * 2 + 1) * 2 + 2) * 2 + 3 and ms > 0
+    same, waited_ms, launch_ms = bench.median_step_ms(step, jnp.float32(0), keys, 0)
+    assert 0 < launch_ms <= waited_ms
     assert float(same) == float(carry)
 
 
