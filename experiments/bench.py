@@ -584,6 +584,9 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
         },
         "prefill_min": run.prefill * (policy_ms["1"] * 1e-3 + env_s) / 60,
         "eval_min": (periodic + final) * PONG_EPISODE_STEPS * eval_step_s / 60,
+        # Its two parts: the issue's target counts the final evaluation, not the periodic ones.
+        "periodic_eval_min": periodic * PONG_EPISODE_STEPS * eval_step_s / 60,
+        "final_eval_min": final * PONG_EPISODE_STEPS * eval_step_s / 60,
         "compile_min": (compile_s or 0.0) / 60,
         "train_min": None, "total_min": None,
     }
@@ -636,6 +639,17 @@ def slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-") or "device"
 
 
+def projection_parts(p: dict[str, Any]) -> str:
+    """' (train 26.76, periodic evals 3.00, final eval 2.33, compile 3.49, prefill 0.33)', in
+    minutes, for a projection that has them (results of 2026-12-24 and later)."""
+    names = (("train_min", "train"), ("periodic_eval_min", "periodic evals"),
+             ("final_eval_min", "final eval"), ("compile_min", "compile"),
+             ("prefill_min", "prefill"))
+    if any(p.get(key) is None for key, _ in names):
+        return ""
+    return " (" + ", ".join(f"{label} {p[key]:.2f}" for key, label in names) + ")"
+
+
 def print_table(result: dict[str, Any]) -> None:
     def fmt(value, unit=""):
         if value is None:
@@ -665,7 +679,8 @@ def print_table(result: dict[str, Any]) -> None:
          f"in {ev['workers']} workers, {fmt(ev['loop_agent_steps_per_s'], ' steps/s')} in one "
          f"process"),
         ("agent steps/s", fmt(result["agent_steps_per_s"])),
-        ("100k projection", fmt(result["projected_100k_min"], " min")),
+        ("100k projection", fmt(result["projected_100k_min"], " min") + projection_parts(
+            result.get("projection_100k") or {})),
         ("peak memory", fmt(result["peak_memory_gb"], " GiB")),
     ]
     width = max(len(name) for name, _ in rows)

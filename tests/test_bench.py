@@ -91,6 +91,16 @@ def test_back_to_back_runs_every_step_in_order():
     assert float(same) == float(carry)
 
 
+def test_projection_parts_in_the_table():
+    """The table's projection row names its parts; a result without the two evaluation parts
+    (before 2026-12-24 evening) shows the total alone."""
+    p = bench.project_100k(100.0, {"1": 2.0, "16": 4.0}, 1000.0, 1600.0, 8, 120.0)
+    assert bench.projection_parts(p) == (" (train 15.60, periodic evals 8.40, final eval 6.53,"
+                                         " compile 2.00, prefill 0.32)")
+    assert bench.projection_parts({**p, "periodic_eval_min": None}) == ""
+    assert bench.projection_parts({}) == ""
+
+
 def test_projection_of_a_100k_run_by_hand():
     """The atari100k schedule (100k steps, 6,400 of prefill, 9 evaluations of 8 episodes, at
     10k to 90k, and a final one of 100, over 16 envs, 4,000-step episodes) at made-up rates,
@@ -103,6 +113,8 @@ def test_projection_of_a_100k_run_by_hand():
     # 9 periodic evaluations of ceil(8 / 16) = 1 episode a sub-env and a final one of
     # ceil(100 / 16) = 7: 16 episodes of 4,000 vector steps of 4 ms + 16 env steps at 1,600/s.
     assert p["eval_min"] == pytest.approx(16 * 4000 * (0.004 + 0.01) / 60)  # 14.933
+    assert p["periodic_eval_min"] == pytest.approx(9 * 4000 * (0.004 + 0.01) / 60)  # 8.4
+    assert p["final_eval_min"] == pytest.approx(7 * 4000 * (0.004 + 0.01) / 60)  # 6.533
     assert p["compile_min"] == 2.0
     assert p["total_min"] == pytest.approx(0.32 + 15.6 + 16 * 4000 * 0.014 / 60 + 2.0)
     assert p["assumptions"]["env_workers"] == 8
