@@ -640,8 +640,8 @@ def slug(text: str) -> str:
 
 
 def projection_parts(p: dict[str, Any]) -> str:
-    """' (train 26.76, periodic evals 3.00, final eval 2.33, compile 3.49, prefill 0.33)', in
-    minutes, for a projection that has them (results of 2026-12-24 and later)."""
+    """' (train 26.76, periodic evals 2.99, final eval 2.33, compile 3.49, prefill 0.33)', in
+    minutes, for a projection that has them (files written from dc1f5ba on); '' otherwise."""
     names = (("train_min", "train"), ("periodic_eval_min", "periodic evals"),
              ("final_eval_min", "final eval"), ("compile_min", "compile"),
              ("prefill_min", "prefill"))

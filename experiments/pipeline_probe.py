@@ -78,8 +78,9 @@ def make_pipelined(agent, batch, stream: bool):
 
 def time_calls(call, carry, keys: list, warmup: int) -> dict:
     """call(carry, key) -> (carry, out), timed by bench's helpers: the first call's seconds
-    (compilation), then after `warmup` calls the median ms of half the rest each waited for, and
-    the mean ms of the other half back to back with the median ms until such a call returned."""
+    (compilation), then after `warmup` calls the median ms of half the rest each waited for,
+    with the median ms until such a call returned, and the mean ms of the other half back to
+    back."""
     start = time.perf_counter()
     carry = jax.block_until_ready(call(carry, keys[0]))[0]
     first_s = time.perf_counter() - start

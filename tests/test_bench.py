@@ -93,7 +93,7 @@ def test_back_to_back_runs_every_step_in_order():
 
 def test_projection_parts_in_the_table():
     """The table's projection row names its parts; a result without the two evaluation parts
-    (before 2026-12-24 evening) shows the total alone."""
+    (written before they existed) shows the total alone."""
     p = bench.project_100k(100.0, {"1": 2.0, "16": 4.0}, 1000.0, 1600.0, 8, 120.0)
     assert bench.projection_parts(p) == (" (train 15.60, periodic evals 8.40, final eval 6.53,"
                                          " compile 2.00, prefill 0.32)")
