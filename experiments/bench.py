@@ -562,6 +562,8 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
     # Periodic evaluations before the last step (at the last one only the final one runs).
     periodic = ((TARGET_STEPS - 1) // run.eval_every) * math.ceil(run.eval_episodes / run.eval_envs)
     final = math.ceil(run.final_eval_episodes / run.eval_envs)
+    # Minutes of each: the target counts the final evaluation, not the periodic ones.
+    periodic_min, final_min = (n * PONG_EPISODE_STEPS * eval_step_s / 60 for n in (periodic, final))
     out = {
         "assumptions": {
             "agent_steps": TARGET_STEPS, "prefill": run.prefill,
@@ -583,10 +585,8 @@ def project_100k(agent_steps_per_s: float | None, policy_ms: dict[str, float],
                         else "; no Pong env rate: env time left out"),
         },
         "prefill_min": run.prefill * (policy_ms["1"] * 1e-3 + env_s) / 60,
-        "eval_min": (periodic + final) * PONG_EPISODE_STEPS * eval_step_s / 60,
-        # Its two parts: the target counts the final evaluation, not the periodic ones.
-        "periodic_eval_min": periodic * PONG_EPISODE_STEPS * eval_step_s / 60,
-        "final_eval_min": final * PONG_EPISODE_STEPS * eval_step_s / 60,
+        "eval_min": periodic_min + final_min,
+        "periodic_eval_min": periodic_min, "final_eval_min": final_min,
         "compile_min": (compile_s or 0.0) / 60,
         "train_min": None, "total_min": None,
     }
