@@ -5,7 +5,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
-from twister_jax.networks.vision import dense_init
+from twister_jax.networks.vision import dense_init, row_layer_norm
 
 
 class MLP(nn.Module):
@@ -27,7 +27,7 @@ class MLP(nn.Module):
         x = x.astype(self.dtype)
         for _ in range(self.layers):
             x = nn.Dense(self.units, use_bias=False, kernel_init=dense_init, dtype=self.dtype)(x)
-            x = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)(x)
+            x = row_layer_norm(self.ln_eps)(x)
             x = nn.silu(x).astype(self.dtype)
         out_init = nn.initializers.zeros if self.zero_out else dense_init
         x = nn.Dense(self.out_dim, kernel_init=out_init, dtype=self.dtype)(x)

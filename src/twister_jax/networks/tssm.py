@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from twister_jax.networks.vision import dense_init
+from twister_jax.networks.vision import dense_init, row_layer_norm
 from twister_jax.types import KVCache
 
 NEG_INF = -1e30
@@ -176,11 +176,11 @@ class Block(nn.Module):
         att, kv = RelativeAttention(self.width, self.num_heads, self.context, self.dropout,
                                     self.dtype, name="attention")(x, memory, mask, dist,
                                                                   deterministic)
-        x = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)(x + att).astype(self.dtype)
+        x = row_layer_norm(self.ln_eps)(x + att).astype(self.dtype)
         f = nn.relu(nn.Dense(self.ff_dim, kernel_init=dense_init, dtype=self.dtype)(x))
         f = nn.Dense(self.width, kernel_init=dense_init, dtype=self.dtype)(f)
         f = nn.Dropout(self.dropout)(f, deterministic=deterministic)
-        x = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)(x + f).astype(self.dtype)
+        x = row_layer_norm(self.ln_eps)(x + f).astype(self.dtype)
         return x, kv
 
 
@@ -213,9 +213,9 @@ class TSSM(nn.Module):
         dense = lambda: nn.Dense(self.width, use_bias=False, kernel_init=dense_init,
                                  dtype=self.dtype)
         self.mix_in = dense()
-        self.mix_ln_in = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)
+        self.mix_ln_in = row_layer_norm(self.ln_eps)
         self.mix_out = dense()
-        self.mix_ln_out = nn.LayerNorm(epsilon=self.ln_eps, dtype=jnp.float32)
+        self.mix_ln_out = row_layer_norm(self.ln_eps)
         self.blocks = [
             Block(self.width, self.num_heads, self.ff_dim, self.context, self.dropout,
                   self.transformer_ln_eps, self.dtype, name=f"block_{i}")
