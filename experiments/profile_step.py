@@ -70,6 +70,7 @@ PARTS = (
 )
 # --part -> the name of its jitted function, which XLA's module name contains.
 PART_MODULES = {"train": "update", "wm": "wm_step", "ac": "ac_step"}
+KERNELS_PER_OP = 8  # kernel names listed for an instruction that ran several
 SKIP_LINES = ("XLA Modules", "XLA Ops", "Steps", "Framework", "Source", "XLA TraceMe")
 
 
@@ -334,7 +335,9 @@ def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, d
     """Kernel milliseconds per step, grouped several ways. A kernel of a command buffer that
     several fusions share (`shared`, from `kernel_groups`) counts for each of them in equal parts
     (exact when each runs it once a step, for the same time: the usual case, as the sharers have
-    the same shapes); `top_ops` gives each instruction's `shared_by`."""
+    the same shapes); `top_ops` gives each instruction's `shared_by`, and for one that ran
+    kernels of several names (a command buffer's library kernels, which keep its name) their
+    `kernels`: name, ms and launches per step, costliest first, at most `KERNELS_PER_OP`."""
     shared = shared or {}
 
     def per_step_ms(ns: float) -> float:
@@ -346,6 +349,7 @@ def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, d
     ops: collections.Counter = collections.Counter()
     counts: collections.Counter = collections.Counter()
     kernels: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    kernel_ns: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     by_kernel = {re.sub(r"[.\-]", "_", name): name for name in names}
     for ev in events:
         members = instructions(ev, names, by_kernel, shared)
@@ -359,14 +363,21 @@ def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, d
             ops[op] += d
             counts[op] += 1 / len(members)
             kernels[op][ev["kernel"]] += 1
+            kernel_ns[op][ev["kernel"]] += d
     out: dict[str, Any] = {
         name: {k: round(per_step_ms(v), 4) for k, v in counter.most_common()}
         for name, counter in groups.items()}
-    out["top_ops"] = [
-        {"op": op, "ms_per_step": round(per_step_ms(ns), 4),
-         "launches_per_step": counts[op] / steps, "shared_by": len(shared.get(op, (op,))),
-         "op_name": names.get(op, ""), "kernel": kernels[op].most_common(1)[0][0][:160]}
-        for op, ns in ops.most_common(top)]
+    out["top_ops"] = []
+    for op, ns in ops.most_common(top):
+        entry = {"op": op, "ms_per_step": round(per_step_ms(ns), 4),
+                 "launches_per_step": counts[op] / steps, "shared_by": len(shared.get(op, (op,))),
+                 "op_name": names.get(op, ""), "kernel": kernels[op].most_common(1)[0][0][:160]}
+        if len(kernels[op]) > 1:
+            entry["kernels"] = [
+                {"kernel": name[:160], "ms_per_step": round(per_step_ms(k_ns), 4),
+                 "launches_per_step": kernels[op][name] / steps}
+                for name, k_ns in kernel_ns[op].most_common(KERNELS_PER_OP)]
+        out["top_ops"].append(entry)
     return out
 
 
@@ -475,6 +486,9 @@ def main(argv: list[str] | None = None) -> int:
     for op in result["top_ops"][:15]:
         print(f"  {op['ms_per_step']:9.3f} ms  x{op['launches_per_step']:<5g} {op['op']:<24} "
               f"{op['op_name'][:90]}")
+        for k in op.get("kernels", ()):
+            print(f"  {'':9} {k['ms_per_step']:9.3f} ms  x{k['launches_per_step']:<5g} "
+                  f"{k['kernel'][:90]}")
     if args.out:
         bench.write_json(result, args.out)
     return 0

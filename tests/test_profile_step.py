@@ -148,6 +148,23 @@ def test_kernels_of_a_command_buffer_are_attributed_to_the_fusions_they_are_name
     assert out["by_part"] == {"decoder (backward)": 3.0, "other (forward)": 1.0}
     assert [(op["op"], op["ms_per_step"]) for op in out["top_ops"]] == [
         ("fusion.12", 3.0), ("command_buffer_7", 1.0)]
+    assert all("kernels" not in op for op in out["top_ops"])  # one kernel name each
+
+
+def test_a_command_buffer_lists_its_library_kernels():
+    # cuBLAS and cuDNN kernels inside a command buffer all carry its name: its entry lists
+    # them by name, costliest first, with their launches.
+    events = [{"kernel": "Memset", "op": "command_buffer_9", "duration_ns": 1e5}] * 4 + [
+        {"kernel": "sm90_xmma_gemm_a", "op": "command_buffer_9", "duration_ns": 2e6},
+        {"kernel": "sm90_xmma_gemm_b", "op": "command_buffer_9", "duration_ns": 1e6},
+        {"kernel": "sm90_xmma_gemm_a", "op": "command_buffer_9", "duration_ns": 2e6}]
+    out = profile_step.summarise(events, {}, steps=2, depth=2, top=5)
+    (entry,) = out["top_ops"]
+    assert entry["kernel"] == "Memset" and entry["ms_per_step"] == 2.7
+    assert entry["kernels"] == [
+        {"kernel": "sm90_xmma_gemm_a", "ms_per_step": 2.0, "launches_per_step": 1.0},
+        {"kernel": "sm90_xmma_gemm_b", "ms_per_step": 0.5, "launches_per_step": 0.5},
+        {"kernel": "Memset", "ms_per_step": 0.2, "launches_per_step": 2.0}]
 
 
 SHARED_HLO = """
