@@ -6,10 +6,13 @@ device's busy time per agent step, as one JSON file.
 
 `train.train` runs on atari:pong as `bench.py`'s end-to-end measure runs it (a prefill of one
 window, then one update per agent step), with the loop's calls wrapped in timers (`PHASES`).
-From the `--skip`-th update on, past compilation, two windows of `--window` loop iterations
-are timed: the first with the timers alone (`untraced`), the second also under
-`jax.profiler.trace` (`traced`). A window runs from one `train_step` call to the one
-`--window` iterations later, so it holds whole iterations. Each window gives the host's
+From the `--skip`-th update on, past compilation, `--untraced` + 1 consecutive windows of
+`--window` loop iterations are timed: the first ones with the timers alone (`untraced_1`,
+`untraced_2`, ...), the last also under `jax.profiler.trace` (`traced`). `untraced` in
+`host_ms_per_step` is the untraced window of median wall time (the lower one of an even
+count), and `untraced_wall_ms` lists every untraced window's ms per agent step, so one slow
+window shows as such. A window runs from one `train_step` call to the one `--window`
+iterations later, so it holds whole iterations. Each window gives the host's
 milliseconds per agent step in each phase (what is left is `other`: the loop's own Python,
 the logger, the progress bar); the traced one also the device's busy time per agent step (the
 union of its kernels' intervals), its kernel time by XLA module and its longest idle gaps
@@ -67,20 +70,23 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="updates before the first window (compilation and warm-up)")
     p.add_argument("--window", type=int, default=250,
                    help="loop iterations per window (the paper preset fetches metrics every 250)")
+    p.add_argument("--untraced", type=int, default=3,
+                   help="untraced windows before the traced one (their median is reported)")
     p.add_argument("--gaps", type=int, default=20, help="longest device idle gaps listed")
     p.add_argument("--out", default=None, help="JSON path (default: print only)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
-    if args.skip < 1 or args.window < 2 or args.gaps < 0:
-        p.error("--skip must be at least 1, --window at least 2 and --gaps at least 0")
+    if args.skip < 1 or args.window < 2 or args.untraced < 1 or args.gaps < 0:
+        p.error("--skip and --untraced must be at least 1, --window at least 2 and --gaps at "
+                "least 0")
     return args
 
 
 class Timers:
     """Host seconds per phase, and the windows' boundaries, driven by the train-step calls."""
 
-    def __init__(self, skip: int, window: int, trace_dir: str):
-        self.skip, self.window, self.trace_dir = skip, window, trace_dir
+    def __init__(self, skip: int, window: int, trace_dir: str, untraced: int = 1):
+        self.skip, self.window, self.trace_dir, self.untraced = skip, window, trace_dir, untraced
         self.updates = 0
         self.agent_steps = 0
         self.current: collections.Counter | None = None
@@ -110,22 +116,28 @@ class Timers:
                               "phases_s": dict(self.current),
                               "phases_off_main_thread": sorted(self.off_main)}
 
+    def names(self) -> list[str]:
+        """The windows in the order they run."""
+        return [f"untraced_{i + 1}" for i in range(self.untraced)] + ["traced"]
+
     def before_update(self) -> None:
         """Called as each `train_step` call starts: opens and closes the windows."""
-        n, s, w = self.updates, self.skip, self.window
-        if n == s + w:
-            self._close("untraced")
-        if n == s + 2 * w:
-            self._close("traced")
+        n, s, w, k = self.updates, self.skip, self.window, self.untraced
+        self.updates += 1
+        if n < s or (n - s) % w or n > s + (k + 1) * w:
+            return
+        i = (n - s) // w  # window i - 1 closes here, and window i opens
+        if i >= 1:
+            self._close(self.names()[i - 1])
+        if i == k + 1:
             jax.profiler.stop_trace()
             self.current = None
-        if n in (s, s + w):
-            if n == s + w:
-                jax.profiler.start_trace(self.trace_dir)
-            with self._lock:
-                self.current, self.off_main = collections.Counter(), set()
-            self._start = (time.perf_counter(), self.agent_steps)
-        self.updates += 1
+            return
+        if i == k:
+            jax.profiler.start_trace(self.trace_dir)
+        with self._lock:
+            self.current, self.off_main = collections.Counter(), set()
+        self._start = (time.perf_counter(), self.agent_steps)
 
 
 class TimedAction:
@@ -256,10 +268,22 @@ def device_summary(xspace_path: str, agent_steps: int, gaps: int) -> dict[str, A
     }
 
 
+def host_summary(timers: Timers) -> dict[str, Any]:
+    """`host_ms_per_step` of every window, `untraced` (the untraced window of median wall time)
+    and `untraced_wall_ms` (the untraced windows' ms per agent step, in order)."""
+    out = {name: per_step_ms(timers.windows[name]) for name in timers.names()}
+    walls = [out[name]["wall"] for name in timers.names()[:-1]]
+    median = sorted(range(len(walls)), key=walls.__getitem__)[(len(walls) - 1) // 2]
+    out["untraced"] = out[f"untraced_{median + 1}"]
+    out["untraced_wall_ms"] = walls
+    return out
+
+
 def run_config(args) -> configs.TrainConfig:
     agent_cfg = bench.agent_config(args.preset, args.dtype, args.unroll)
     prefill = agent_cfg.seq_len
-    total = prefill + args.skip + 2 * args.window + 2  # the last window closes on an update
+    # The last window closes on an update.
+    total = prefill + args.skip + (args.untraced + 1) * args.window + 2
     return bench.pong_training_config(agent_cfg, args.preset, prefill, total, args.seed)
 
 
@@ -270,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"device: {device.device_kind} ({jax.default_backend()})", flush=True)
     cfg = run_config(args)
     trace_dir = tempfile.mkdtemp(prefix="profile-loop-trace-")
-    timers = Timers(args.skip, args.window, trace_dir)
+    timers = Timers(args.skip, args.window, trace_dir, args.untraced)
     start = time.perf_counter()
     try:
         with instrumented(timers):
@@ -278,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         shutil.rmtree(cfg.logdir, ignore_errors=True)
     wall_s = time.perf_counter() - start
-    if set(timers.windows) != {"untraced", "traced"}:
+    if list(timers.windows) != timers.names():
         raise SystemExit(f"the run closed windows {sorted(timers.windows)} only")
     result: dict[str, Any] = {
         "device": device.device_kind,
@@ -296,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         "run_wall_s": wall_s,
         "skip": args.skip,
         "windows": timers.windows,
-        "host_ms_per_step": {name: per_step_ms(w) for name, w in timers.windows.items()},
+        "host_ms_per_step": host_summary(timers),
     }
     paths = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
     result["device_trace"] = (
@@ -304,9 +328,13 @@ def main(argv: list[str] | None = None) -> int:
         else {"error": f"no .xplane.pb under {trace_dir}"})
     shutil.rmtree(trace_dir, ignore_errors=True)
 
-    for name, ms in result["host_ms_per_step"].items():
+    host = result["host_ms_per_step"]
+    for name in timers.names():
+        ms = host[name]
         print(f"{name}: {ms['wall']:.2f} ms per agent step; "
               + ", ".join(f"{p} {ms[p]:.3f}" for p in (*PHASES, "other")))
+    print(f"untraced median: {host['untraced']['wall']:.2f} ms per agent step, of "
+          + ", ".join(f"{w:.2f}" for w in host["untraced_wall_ms"]))
     dev = result["device_trace"]
     if "error" not in dev:
         print(f"device: busy {dev['busy_ms_per_step']:.2f} ms of {dev['span_ms_per_step']:.2f} "

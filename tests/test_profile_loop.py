@@ -14,24 +14,41 @@ sys.path.insert(0, str(ROOT / "experiments"))
 import profile_loop  # noqa: E402
 
 
-def test_windows_hold_whole_iterations_and_the_traced_one_is_traced(tmp_path, monkeypatch):
+@pytest.mark.parametrize("untraced", [1, 3])
+def test_windows_hold_whole_iterations_and_the_traced_one_is_traced(tmp_path, monkeypatch,
+                                                                    untraced):
     traces = []
     monkeypatch.setattr(profile_loop.jax.profiler, "start_trace", lambda d: traces.append(d))
     monkeypatch.setattr(profile_loop.jax.profiler, "stop_trace", lambda: traces.append("stop"))
-    timers = profile_loop.Timers(skip=2, window=3, trace_dir=str(tmp_path))
+    timers = profile_loop.Timers(skip=2, window=3, trace_dir=str(tmp_path), untraced=untraced)
     sample = timers.wrap("sample", lambda: None)
-    for update in range(2 + 2 * 3 + 1):
+    tracing = []
+    for update in range(2 + (untraced + 1) * 3 + 3):  # past the last window
         timers.before_update()
+        tracing.append(len(traces) == 1)
         sample()  # one timed call per iteration, in a window from the 3rd update on
         timers.agent_steps += 2  # two envs
         if update == 1:
             assert timers.windows == {} and timers.current is None
     assert traces == [str(tmp_path), "stop"]
-    assert set(timers.windows) == {"untraced", "traced"}
+    first_traced = 2 + untraced * 3
+    assert tracing == [first_traced <= u < first_traced + 3 for u in range(len(tracing))]
+    assert list(timers.windows) == [f"untraced_{i + 1}" for i in range(untraced)] + ["traced"]
+    assert list(timers.windows) == timers.names()
     for window in timers.windows.values():
         assert window["iterations"] == 3 and window["agent_steps"] == 6
         assert set(window["phases_s"]) == {"sample"}
         assert window["phases_off_main_thread"] == []
+
+
+def test_host_summary_reports_the_median_untraced_window(tmp_path):
+    timers = profile_loop.Timers(skip=1, window=2, trace_dir=str(tmp_path), untraced=4)
+    for name, wall in zip(timers.names(), (0.05, 0.02, 0.09, 0.03, 0.01), strict=True):
+        timers.windows[name] = {"agent_steps": 10, "wall_s": wall, "phases_s": {}}
+    out = profile_loop.host_summary(timers)
+    assert out["untraced_wall_ms"] == pytest.approx([5.0, 2.0, 9.0, 3.0])
+    assert out["untraced"] is out["untraced_4"]  # 3 ms: the lower middle of 2, 3, 5, 9
+    assert out["traced"]["wall"] == pytest.approx(1.0)
 
 
 def test_per_step_ms_leaves_phases_of_another_thread_out_of_other():
