@@ -24,6 +24,7 @@ from twister_jax.networks.vision import (
     StridedConvTranspose,
     conv_patches,
     dense_init,
+    row_layer_norm,
 )
 from twister_jax.world_model import flat
 
@@ -337,6 +338,23 @@ def test_strided_conv_transpose_bfloat16():
     chex.assert_type(got, jnp.bfloat16)
     want = StridedConvTranspose(3).apply(params, x)
     np.testing.assert_allclose(np.asarray(got, np.float32), want, rtol=0.05, atol=0.05)
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_row_layer_norm_is_the_two_pass_norm(jit):
+    # Rows far from zero with a small spread: E[x^2] - E[x]^2 cancels to rounding noise in
+    # float32 there (the one-pass form misses by more than 1 on these rows), the mean of
+    # squared deviations does not.
+    x = (100.0 + 0.01 * np.random.default_rng(0).standard_normal((4, 512))).astype(np.float32)
+    ln = row_layer_norm(1e-6)
+    params = ln.init(jax.random.PRNGKey(0), x)
+    apply = jax.jit(ln.apply) if jit else ln.apply
+    got = np.asarray(apply(params, x))
+    x64 = x.astype(np.float64)
+    dev = x64 - x64.mean(-1, keepdims=True)
+    want = dev / np.sqrt((dev ** 2).mean(-1, keepdims=True) + 1e-6)  # scale 1, bias 0 at init
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, want, atol=1e-2)
 
 
 def test_paper_parameter_counts():

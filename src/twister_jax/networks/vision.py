@@ -25,13 +25,14 @@ dense_init = nn.initializers.variance_scaling(1.0, "fan_avg", "truncated_normal"
 
 
 def row_layer_norm(eps: float) -> nn.LayerNorm:
-    """The LayerNorm of the MLP heads and the TSSM (rows of 512 features): float32, with the
-    variance as the mean of squared deviations from the mean (two passes) rather than
-    E[x^2] - E[x]^2. Besides being the exact form, it lets XLA fuse those norms into fewer GPU
-    kernels: on an H100 the actor-critic step ran 1,116 kernels instead of 1,458, and both
-    steps' kernels took 0.44 ms less (experiments/README.md). The convolutional layers keep
-    the one-pass form: with every LayerNorm in two passes, theirs included, the world-model
-    step's kernels took 0.8 ms more on an H200.
+    """The LayerNorm of the MLP heads and the TSSM (rows of 512 features at the paper's sizes):
+    float32, with the variance as the mean of squared deviations from the mean (two passes)
+    rather than E[x^2] - E[x]^2. Besides being the more accurate form in floating point, it let
+    XLA fuse those norms into fewer GPU kernels: on an H100 the actor-critic step ran 1,116
+    kernels instead of 1,458, and the two steps' busy time fell by 0.44 ms
+    (experiments/README.md). The convolutional layers keep the one-pass form: with every
+    LayerNorm in two passes, theirs included, the world-model step's kernels took 0.8 ms more
+    on an H200 (an earlier version, with cuDNN's decoder), which points at theirs.
     """
     return nn.LayerNorm(epsilon=eps, use_fast_variance=False, dtype=jnp.float32)
 
