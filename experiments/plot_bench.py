@@ -9,10 +9,11 @@ world-model and actor-critic parts, the two forward passes and one env's policy 
 labelled by its dtype. For `profile_step.py` files (as `ab_profile.py` writes them, one per
 variant): the untimed and traced step, the device's busy and idle time and the kernel time by
 kind, each bar labelled by its file name (the variant). For `profile_loop.py` files: the
-untraced window's host milliseconds per agent step, in all and by phase, each bar labelled by its
-file name. All files must be of one kind. The title
-names the device(s) of the files. Needs matplotlib (the `plot` extra: `pip install -e '.[plot]'`;
-Agg backend), imported in `main` so that nothing else in the repository depends on it.
+host milliseconds per agent step of the untraced window (of median wall time, where a file
+has several), in all and by phase, each bar labelled by its file name. All files must be of
+one kind. The title names the device(s) of the files. Needs matplotlib (the `plot` extra:
+`pip install -e '.[plot]'`; Agg backend), imported in `main` so that nothing else in the
+repository depends on it.
 """
 
 from __future__ import annotations

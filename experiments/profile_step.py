@@ -336,8 +336,9 @@ def summarise(events: list[dict[str, Any]], names: dict[str, str], steps: int, d
     several fusions share (`shared`, from `kernel_groups`) counts for each of them in equal parts
     (exact when each runs it once a step, for the same time: the usual case, as the sharers have
     the same shapes); `top_ops` gives each instruction's `shared_by`, and for one that ran
-    kernels of several names (a command buffer's library kernels, which keep its name) their
-    `kernels`: name, ms and launches per step, costliest first, at most `KERNELS_PER_OP`."""
+    kernels of several names (a cuDNN call's kernels, or a command buffer's library kernels,
+    which keep its name) their `kernels`: name, ms and launches per step, costliest first, at
+    most `KERNELS_PER_OP`."""
     shared = shared or {}
 
     def per_step_ms(ns: float) -> float:

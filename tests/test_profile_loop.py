@@ -61,3 +61,14 @@ def test_per_step_ms_leaves_phases_of_another_thread_out_of_other():
     assert ms["keys"] == 0.0  # a phase not timed
     serial = dict(window, phases_off_main_thread=[])
     assert profile_loop.per_step_ms(serial)["other"] == pytest.approx(25.0 - 37.5)
+
+
+@pytest.mark.parametrize("untraced", [1, 3])
+def test_the_run_is_long_enough_for_every_window_to_close(untraced):
+    # A window closes on the train-step call that opens the next span; the last one needs an
+    # update after it, so the run must hold skip + (untraced + 1) * window + 1 updates.
+    args = profile_loop.parse_args(["--preset", "debug", "--skip", "4", "--window", "8",
+                                    "--untraced", str(untraced)])
+    cfg = profile_loop.run_config(args)
+    updates = (cfg.steps - cfg.prefill) * cfg.updates_per_step
+    assert updates >= args.skip + (untraced + 1) * args.window + 1
