@@ -63,6 +63,7 @@ if importlib.util.find_spec("twister_jax") is None:  # run from a checkout witho
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from twister_jax import config as configs  # noqa: E402
@@ -191,16 +192,26 @@ def make_ac_step(agent: Agent) -> Callable:
     return jax.jit(ac_step, donate_argnums=0)
 
 
+def checksum(tree) -> jax.Array:
+    """The float32 sum of every entry of `tree`: one scalar that depends on all of it."""
+    return sum(jnp.sum(jnp.asarray(x, jnp.float32)) for x in jax.tree_util.tree_leaves(tree))
+
+
 def make_forward_parts(agent: Agent) -> dict[str, Callable]:
-    """Forward passes alone, for the per-part table: (state, batch or posterior, key) -> out."""
+    """Forward passes alone, for the per-part table: (state, batch or posterior, key) -> a
+    scalar. Each program computes all of its outputs (the loss with its metrics and posterior,
+    or the whole imagined trajectory) and returns only their `checksum`, so that the time is
+    the computation's, not that of allocating and writing outputs that the steps consume
+    inside their programs."""
     cfg, nets = agent.config, agent.networks
 
     def wm_forward(state: TrainState, batch: Batch, key: jax.Array):
-        return world_model_loss(state.wm_params, batch, key, nets, cfg, agent.discrete)
+        return checksum(world_model_loss(state.wm_params, batch, key, nets, cfg,
+                                         agent.discrete))
 
     def imagine_forward(state: TrainState, posterior: Posterior, key: jax.Array):
-        return imagine(state.wm_params, state.actor_params, posterior, key, nets,
-                       cfg.ac.horizon, agent.discrete, cfg.ac.unroll)
+        return checksum(imagine(state.wm_params, state.actor_params, posterior, key, nets,
+                                cfg.ac.horizon, agent.discrete, cfg.ac.unroll))
 
     return {"wm_forward": jax.jit(wm_forward), "imagine_forward": jax.jit(imagine_forward)}
 

@@ -139,3 +139,35 @@ def test_bench_commit_names_the_commit_of_a_copied_tree(monkeypatch):
     monkeypatch.delenv("BENCH_COMMIT")
     found = bench.git_commit()
     assert found["commit"] != "abc1234" and set(found) == {"commit", "dirty"}
+
+
+def test_checksum_sums_every_entry_of_a_tree():
+    import jax.numpy as jnp
+
+    tree = {"a": jnp.arange(4, dtype=jnp.bfloat16).reshape(2, 2), "b": (jnp.ones(3), 2.5)}
+    got = bench.checksum(tree)
+    assert got.dtype == jnp.float32 and float(got) == 0 + 1 + 2 + 3 + 3 + 2.5
+
+
+def test_forward_parts_return_one_scalar():
+    # The per-part forward programs return only the checksum of what they compute (traced,
+    # not compiled: the debug agent's shapes).
+    import jax
+    import numpy as np
+
+    from twister_jax.agent import make_agent
+    from twister_jax.config import debug_agent
+    from twister_jax.envs.base import ActionSpec
+
+    cfg = debug_agent()
+    agent = make_agent(cfg, ActionSpec(True, 3))
+    key = jax.random.PRNGKey(0)
+    state = jax.eval_shape(agent.init, key)
+    batch = bench.synthetic_batch(np.random.default_rng(0), cfg.batch_size, cfg.seq_len, 3)
+    parts = bench.make_forward_parts(agent)
+    out = jax.eval_shape(parts["wm_forward"], state, batch, key)
+    assert out.shape == () and out.dtype == np.float32
+    posterior = jax.eval_shape(
+        lambda s, b, k: agent.world_model_update(s, b, k)[2], state, batch, key)
+    out = jax.eval_shape(parts["imagine_forward"], state, posterior, key)
+    assert out.shape == () and out.dtype == np.float32
