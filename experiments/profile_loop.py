@@ -85,7 +85,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 class Timers:
     """Host seconds per phase, and the windows' boundaries, driven by the train-step calls."""
 
-    def __init__(self, skip: int, window: int, trace_dir: str, untraced: int = 1):
+    def __init__(self, skip: int, window: int, trace_dir: str, untraced: int):
         self.skip, self.window, self.trace_dir, self.untraced = skip, window, trace_dir, untraced
         self.updates = 0
         self.agent_steps = 0
